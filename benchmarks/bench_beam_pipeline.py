@@ -5,8 +5,9 @@ KITTI sweeps in ../shared/realdata (or --data); prints one JSON line per frame a
 
     OMP_NUM_THREADS=1 python benchmarks/bench_beam_pipeline.py --repeats 20 [--reuse]
 
---reuse labels with a model fitted once on the first frame (``fit_beam_model``, the online
-path: the sensor's geometry is fixed), so each frame costs a predict instead of a fit.
+--reuse labels like the data loaders and ``st3d-ld beams downsample`` do: a ``SensorLabeller``
+fits the default labeller once, on the first frame, and each frame costs a prediction plus
+the check that the model covers it, instead of a fit.
 """
 from __future__ import annotations
 
@@ -24,21 +25,22 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 
 from st3d_plugin.beams.downsample import downsample_mask, frame_seed  # noqa: E402
-from st3d_plugin.beams.labelling import (  # noqa: E402
-    OffsetLineBeams, fit_beam_model, label_beams)
+from st3d_plugin.beams.labelling import label_beams  # noqa: E402
 from st3d_plugin.beams.pointio import read_points  # noqa: E402
+from st3d_plugin.beams.sensor_labeller import SensorLabeller  # noqa: E402
 
 REALDATA = Path(__file__).resolve().parents[1].parent / "shared" / "realdata"
 BUDGET_MS_PER_120K = 25.0
 
 
 def time_frame(points: np.ndarray, seed: int, method: str, mode: str, repeats: int,
-               model: OffsetLineBeams | None) -> tuple:
+               labeller: SensorLabeller | None) -> tuple:
     """Median milliseconds of (labelling, downsampling) over ``repeats`` runs."""
     label_ms, down_ms = [], []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        labels = label_beams(points, 64, method, model=model)
+        labels = (label_beams(points, 64, method, seed=seed) if labeller is None
+                  else labeller.labels(points, seed=seed))
         t1 = time.perf_counter()
         downsample_mask(points, mode, 64, labels=labels, seed=seed)
         t2 = time.perf_counter()
@@ -54,18 +56,19 @@ def main() -> int:
     parser.add_argument("--mode", default="16*")
     parser.add_argument("--repeats", type=int, default=20)
     parser.add_argument("--reuse", action="store_true",
-                        help="label with one model fitted on the first frame")
+                        help="label with one model fitted on the first frame (SensorLabeller)")
     args = parser.parse_args()
     files = sorted(args.data.glob("*.bin"))
     if not files:
         print(f"no KITTI sweeps under {args.data}", file=sys.stderr)
         return 1
     per_120k = []
-    model = fit_beam_model([read_points(files[0])], 64) if args.reuse else None
+    labeller = (SensorLabeller(64, args.method, reference=lambda: read_points(files[0])).fit()
+                if args.reuse else None)
     for path in files:
         points = read_points(path)
         lab, down = time_frame(points, frame_seed(path.name), args.method, args.mode,
-                               args.repeats, model)
+                               args.repeats, labeller)
         scaled = (lab + down) * 120_000 / points.shape[0]
         per_120k.append(scaled)
         print(json.dumps({"frame": path.name, "points": int(points.shape[0]),
@@ -76,7 +79,8 @@ def main() -> int:
                       "mode": args.mode,
                       "repeats": args.repeats, "median_ms_per_120k": round(median, 2),
                       "budget_ms_per_120k": BUDGET_MS_PER_120K,
-                      "within_budget": median <= BUDGET_MS_PER_120K}))
+                      "within_budget": median <= BUDGET_MS_PER_120K,
+                      "refits": None if labeller is None else labeller.refits}))
     return 0
 
 

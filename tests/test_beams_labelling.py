@@ -9,7 +9,7 @@ import pytest
 
 from st3d_plugin.beams.geometry import zenith
 from st3d_plugin.beams.labelling import (METHOD_ALIASES, METHODS, KMeansBeams, OffsetLineBeams,
-                                         fit_beam_model, label_beams)
+                                         _LineTable, fit_beam_model, label_beams)
 from st3d_plugin.beams.pointio import read_points, ring_labels
 from st3d_plugin.beams.rings import agreement, kitti_raw_order_rings
 from st3d_plugin.errors import InputError
@@ -28,6 +28,30 @@ def synthetic_scan(num_beams=32, points_per_beam=600, offsets=(0.0, 0.0), axis=(
     z = d * np.tan(elev[ring]) + h[ring] + rng.normal(0.0, 0.002, ring.size)
     pts = np.c_[d * np.cos(phi) + axis[0], d * np.sin(phi) + axis[1], z, np.ones(ring.size)]
     return pts.astype(np.float32), ring
+
+
+@pytest.mark.parametrize("cell", [0.002, 0.02, 0.2])
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_line_table_assigns_the_nearest_line_of_each_band(cell, dtype):
+    """The cell lookup (one comparison, searchsorted where a cell holds several boundaries)
+    equals a brute-force nearest line at each band's centre: crossing lines, near-duplicates,
+    points beyond the table's zenith range and at the sensor."""
+    rng = np.random.default_rng(7)
+    a = np.sort(rng.uniform(-0.4, 0.1, 40))
+    a[5] = a[6] + 1e-4  # two lines closer than any cell
+    b = rng.uniform(-0.3, 0.3, 40)
+    u_c, n_bands = 1 / 3.0, 32
+    table = _LineTable(a, b, u_c, -0.35, 0.05, cell, n_bands=n_bands)
+    u = np.r_[rng.uniform(0.0, 0.5, 5000), 1e3, 0.0].astype(dtype)
+    v = np.r_[rng.uniform(-0.6, 0.3, 5000), 0.0, -0.1].astype(dtype)
+    band = np.minimum((u / (u + u_c) * n_bands).astype(np.int64), n_bands - 1)
+    t = (band + 0.5) / n_bands
+    values = a[None, :] + (u_c * t / (1 - t))[:, None] * b[None, :]
+    dist = np.abs(v.astype(np.float64)[:, None] - values)
+    got = table.assign(u, v)
+    best = dist.min(1)
+    # exact up to ties between two equally near lines
+    np.testing.assert_allclose(dist[np.arange(u.size), got], best, rtol=0, atol=1e-6)
 
 
 @pytest.mark.parametrize("method", ["offset_lines", "kmeans", "uniform"])

@@ -11,9 +11,9 @@ import pytest
 from data_layout import make_layout
 from ld_toys import tiny_overrides, write_config
 from st3d_plugin.beams.plan import parse_mode
+from st3d_plugin.beams.sensor_labeller import SensorLabeller
 from st3d_plugin.cli.main import main
 from st3d_plugin.config import load_config
-from st3d_plugin.data import paired as paired_module
 from st3d_plugin.data.kitti_dataset import KittiDataset
 from st3d_plugin.data.paired import (TEACHER_KEYS, MiddleDomainDataset, check_offline_folder,
                                      collate_paired)
@@ -99,16 +99,17 @@ def test_collate_paired_gives_a_teacher_sub_batch(base):
 def test_ring_labels_fall_back_to_the_default_labeller(base, monkeypatch):
     methods = []
 
-    def spy(points, num_beams, method, ring=None, seed=0, source=""):
-        methods.append(method)
-        return np.arange(len(points)) % num_beams
+    def spy(self, points, ring=None, seed=0, source=""):
+        methods.append((self.method, self.fits_once))
+        return np.arange(len(points)) % self.num_beams
 
-    monkeypatch.setattr(paired_module, "label_beams", spy)
+    monkeypatch.setattr(SensorLabeller, "labels", spy)
     monkeypatch.setattr(base, "get_ring", lambda frame_id, n: None)
     sample = MiddleDomainDataset(base, parse_mode("16", 64), beam_labels="ring")[0]
-    assert methods == ["default"] and "ring" not in sample
+    # the default labeller, fitted once on the split's first frame; kmeans fits every frame
+    assert methods == [("default", True)] and "ring" not in sample
     MiddleDomainDataset(base, parse_mode("16", 64), beam_labels="kmeans")[0]
-    assert methods == ["default", "kmeans"]
+    assert methods == [("default", True), ("kmeans", False)]
 
 
 def test_offline_folder_from_beams_downsample(base, layout, tmp_path, capsys):

@@ -13,7 +13,6 @@ from typing import Optional, Union
 
 import numpy as np
 
-from st3d_plugin.beams.geometry import azimuth
 from st3d_plugin.beams.labelling import label_beams
 from st3d_plugin.beams.plan import Stage, parse_mode
 from st3d_plugin.beams.pointio import validate_points
@@ -64,19 +63,24 @@ def select_points(points: np.ndarray, labels: np.ndarray, stage: Stage, *, seed:
     if labels.size and (labels.min() < 0 or labels.max() >= n_beams):
         raise InputError(f"{source}: labels span [{labels.min()}, {labels.max()}], should lie in "
                          f"[0, source_beams={n_beams})")
-    keep = labels % stage.beam_stride == kept_beam_offset(stage.beam_stride)
+    kept_beams = np.zeros(n_beams, dtype=bool)
+    kept_beams[kept_beam_offset(stage.beam_stride)::stage.beam_stride] = True
+    keep = kept_beams.take(labels)  # a lookup: int64 modulo costs several times more per point
     if stage.point_stride == 1:
         return keep
     idx = np.flatnonzero(keep)
-    lab = labels[idx].astype(np.int64)
-    order = np.lexsort((azimuth(points[idx]), lab))
+    lab = labels.take(idx)
+    azim = np.arctan2(points[:, 1].take(idx), points[:, 0].take(idx))
+    # one stable sort by beam, then azimuth: |azimuth| <= pi < 4 keeps the beams apart
+    order = np.argsort(lab * 8.0 + azim, kind="stable")
     counts = np.bincount(lab, minlength=n_beams)
-    starts = np.cumsum(counts) - counts
-    sorted_lab = lab[order]
-    rank = np.arange(idx.size) - starts[sorted_lab]
+    sorted_lab = lab.take(order)
+    # rank within the beam, shifted by the beam's phase: a point is kept at multiples of m
     phase = np.random.default_rng(seed).integers(0, stage.point_stride, size=n_beams)
+    shift = (np.cumsum(counts) - counts + phase).astype(np.int32)
+    rank = np.arange(idx.size, dtype=np.int32) - shift.take(sorted_lab)
     mask = np.zeros(points.shape[0], dtype=bool)
-    mask[idx[order[rank % stage.point_stride == phase[sorted_lab]]]] = True
+    mask[idx.take(order[rank % np.int32(stage.point_stride) == 0])] = True
     return mask
 
 

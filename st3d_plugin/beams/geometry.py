@@ -10,9 +10,17 @@ from typing import Tuple
 import numpy as np
 
 
+def planar_norm(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """sqrt(x^2 + y^2) in the inputs' precision: np.hypot guards against overflow that LiDAR
+    coordinates never reach and is not vectorised, so it costs several times more per point."""
+    d = x * x
+    d += y * y
+    return np.sqrt(d, out=d)
+
+
 def horizontal_range(points: np.ndarray) -> np.ndarray:
-    """hypot(x, y): distance from the sensor's vertical axis."""
-    return np.hypot(points[:, 0], points[:, 1])
+    """Distance from the sensor's vertical axis, hypot(x, y)."""
+    return planar_norm(points[:, 0], points[:, 1])
 
 
 def zenith(points: np.ndarray) -> np.ndarray:

@@ -8,7 +8,7 @@ from typing import Callable, Dict, Optional, Sequence, Tuple
 
 import numpy as np
 
-from st3d_plugin.beams.geometry import horizontal_range, zenith, zenith_range
+from st3d_plugin.beams.geometry import horizontal_range, planar_norm, zenith, zenith_range
 from st3d_plugin.beams.pointio import validate_points
 from st3d_plugin.errors import InputError
 
@@ -164,11 +164,28 @@ class OffsetLineBeams:
             cost = np.minimum(np.abs(res), _CLIP * fitted[5]).sum()
             if best is None or cost < best[0]:
                 best = (cost, fitted)
-        spin, a, b, u_ref, self.grid_, _ = best[1]
+        spin, a, b, u_ref, self.grid_, self.gap_ = best[1]
         order = np.argsort(a + b * u_ref)  # lowest beam first, compared at a typical range
         self.axis_offset_, self.intercepts_, self.slopes_ = spin, a[order], b[order]
-        self.table_ = _LineTable(self.intercepts_, self.slopes_, *self.grid_).index_cells()
+        self.table_ = _LineTable(self.intercepts_, self.slopes_, *self.grid_)
         return self
+
+    def coverage(self, points: np.ndarray, labels: Optional[np.ndarray] = None) -> float:
+        """Fraction of the points beyond ``min_range`` (every k-th, about ``n_sample``) lying
+        within a quarter beam gap of their line: near 1 on the frames the lines were fitted
+        on, lower on a scan they do not describe (about 0.5 for lines unrelated to it).
+        ``labels``: this model's predictions for ``points``, if already made."""
+        if not hasattr(self, "table_"):
+            raise InputError("OffsetLineBeams is not fitted: call fit (or fit_beam_model) first")
+        step = max(points.shape[0] // self.n_sample, 1)
+        sub = points[::step]
+        u, v = _line_coords(sub[:, 0], sub[:, 1], sub[:, 2], self.axis_offset_)
+        lab = self.table_.assign(u, v) if labels is None else labels[::step]
+        far = u < 1.0 / self.min_range
+        if not far.any():
+            return 0.0
+        res = v[far] - self.intercepts_[lab[far]] - self.slopes_[lab[far]] * u[far]
+        return float(np.mean(np.abs(res) < 0.25 * self.gap_))
 
     def predict(self, points: np.ndarray) -> np.ndarray:
         """Index (0 = lowest) of the nearest fitted line for every point (any frame of the
@@ -191,8 +208,8 @@ def _fit_lines(xyz, K, spin, min_range, max_slope, source):
     """One start of OffsetLineBeams.fit on one subsample: (axis, a, b, u_ref, grid, gap)."""
     u, v = _line_coords(*xyz, spin)
     a, b, u_ref, b_scan, gap = _hough_init(u, v, K, max_slope, source)
-    v_lo, v_hi = np.quantile(v, [0.001, 0.999])
-    grid = (1.0 / min_range, float(v_lo), float(v_hi), gap / 16)
+    v_lo, v_hi = _quantiles(v, [0.001, 0.999])
+    grid = (1.0 / min_range, float(v_lo), float(v_hi), gap / 2)  # cells: half a beam gap
     a, b, spin = _refine(xyz, spin, a, b, u_ref, b_scan, gap, grid)
     for _ in range(_MAX_REPAIRS):
         repaired = _repair(xyz, spin, a, b, u_ref, b_scan, gap, grid)
@@ -206,11 +223,21 @@ _MIN_SEP = 0.2  # lasers closer than this fraction of the mean gap are not told 
 _SLOPE_PRIOR = 0.3  # how strongly a zenith region's slope is tied to the scan-wide slope
 
 
+def _quantiles(values: np.ndarray, qs: Sequence[float]) -> np.ndarray:
+    """np.quantile's default (linear) quantiles by one partition: np.quantile costs ~0.5 ms a
+    call whatever the size, several times the work on a fit's 8k-point samples."""
+    pos = np.asarray(qs, dtype=np.float64) * (values.size - 1)
+    below = np.floor(pos).astype(np.int64)
+    above = np.minimum(below + 1, values.size - 1)
+    part = np.partition(values, np.unique(np.concatenate([below, above])))
+    return part[below] + (pos - below) * (part[above] - part[below])
+
+
 def _line_coords(x: np.ndarray, y: np.ndarray, z: np.ndarray,
                  axis: Tuple[float, float]) -> Tuple[np.ndarray, np.ndarray]:
     """(1/d, z/d) with d the horizontal range from the spin axis (floored at 1 mm), in the
     inputs' precision (float32 scans stay float32: half the memory traffic)."""
-    d = np.hypot(x - axis[0], y - axis[1])
+    d = planar_norm(x - axis[0], y - axis[1])
     np.maximum(d, 1e-3, out=d)
     u = np.reciprocal(d, out=d)
     return u, z * u
@@ -221,8 +248,8 @@ def _axis_offset(x: np.ndarray, y: np.ndarray, z: np.ndarray, num_beams: int,
     """Horizontal spin-axis offset (m) maximising zenith-histogram sharpness, coarse to fine
     (to a few cm: the line refinement finishes it by least squares); a sensor whose zenith
     shows no azimuth dependence stops after the coarse grid."""
-    v = z / np.hypot(x, y)
-    lo, hi = np.quantile(v, [0.002, 0.998])
+    v = z / planar_norm(x, y)
+    lo, hi = _quantiles(v, [0.002, 0.998])
     width = (hi - lo) / num_beams / 8
     pad = 0.1 * (hi - lo)
     n_bins = int((hi - lo + 2 * pad) / width) + 1
@@ -232,7 +259,7 @@ def _axis_offset(x: np.ndarray, y: np.ndarray, z: np.ndarray, num_beams: int,
         g = step * np.arange(-round(extent / step), round(extent / step) + 1)
         ox = (cx + g[:, None] + 0.0 * g[None, :]).ravel()
         oy = (cy + 0.0 * g[:, None] + g[None, :]).ravel()
-        d = np.hypot(x[None] - ox[:, None], y[None] - oy[:, None])
+        d = planar_norm(x[None] - ox[:, None], y[None] - oy[:, None])
         idx = np.clip(((z[None] / d - lo + pad) / width).astype(np.int64), 0, n_bins - 1)
         idx += np.arange(ox.size)[:, None] * n_bins
         hist = np.bincount(idx.ravel(), minlength=ox.size * n_bins)
@@ -247,11 +274,14 @@ def _axis_offset(x: np.ndarray, y: np.ndarray, z: np.ndarray, num_beams: int,
 
 
 def _box_sum(A: np.ndarray, half: int) -> np.ndarray:
-    """Sum over a sliding window of +-half bins along the last axis."""
+    """Sum over a sliding window of +-half bins along the last axis (clipped at the ends)."""
     n = A.shape[-1]
-    cs = np.concatenate([np.zeros(A.shape[:-1] + (1,)), np.cumsum(A, axis=-1)], axis=-1)
-    i = np.arange(n)
-    return cs[..., np.minimum(i + half + 1, n)] - cs[..., np.maximum(i - half, 0)]
+    cs = np.cumsum(A, axis=-1)
+    # cumulative sums padded with zeros on the left and the total on the right: every window
+    # is then one difference of two slices (fancy indexing costs several times more)
+    ext = np.concatenate([np.zeros(A.shape[:-1] + (half + 1,)), cs,
+                          np.repeat(cs[..., -1:], half, axis=-1)], axis=-1)
+    return ext[..., 2 * half + 1:] - ext[..., :n]
 
 
 def _peak_prominence(M: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
@@ -278,9 +308,9 @@ def _hough_init(u: np.ndarray, v: np.ndarray, K: int, max_slope: float, source: 
                 n_slopes: int = 31, oversample: int = 16, sharp_gaps: int = 2,
                 smooth_gaps: int = 8, ramp_gaps: int = 2):
     """Initial lines (intercepts, slopes), the reference u, the scan-wide slope and beam gap."""
-    v_lo, v_hi = np.quantile(v, [0.002, 0.998])
+    v_lo, v_hi = _quantiles(v, [0.002, 0.998])
     gap = (v_hi - v_lo) / K
-    u_ref = float(np.median(u))
+    u_ref = float(_quantiles(u, [0.5])[0])
     slopes = np.linspace(-max_slope, max_slope, n_slopes)
     # each zenith region is corrected about its own typical range, so that a wrong slope
     # blurs its beams without moving them (ground-hitting beams are seen at one range only)
@@ -291,7 +321,7 @@ def _hough_init(u: np.ndarray, v: np.ndarray, K: int, max_slope: float, source: 
     centres = v_lo + (np.arange(n_reg) + 0.5) * (v_hi - v_lo) / n_reg
     u_reg = np.bincount(reg, u, n_reg)[seen] / cnt[seen]
     du = u - np.interp(v, centres[seen], u_reg)
-    ext = max_slope * float(np.quantile(np.abs(du), 0.99))
+    ext = max_slope * float(_quantiles(np.abs(du), [0.99])[0])
     lo, width = v_lo - ext, gap / oversample
     n_bins = int(np.ceil((v_hi - v_lo + 2 * ext) / width))
     # float32 and two overflow bins per slope keep this, the costliest step, cheap
@@ -346,9 +376,11 @@ def _hough_init(u: np.ndarray, v: np.ndarray, K: int, max_slope: float, source: 
 class _LineTable:
     """Exact nearest line per range band: the sorted midpoints between lines in each band.
 
-    Bands are uniform in u / (u + u_c), so near points keep a band of their own. Lookups are a
-    searchsorted on the concatenated bands; ``index_cells`` adds a (band, zenith-cell) table so
-    that points in cells without a boundary (almost all of a scan) skip the search.
+    Bands are uniform in u / (u + u_c), so near points keep a band of their own. A (band,
+    zenith-cell) table holds how many midpoints lie below each cell and the lowest midpoint in
+    it: a point's rank is one comparison unless its cell holds two or more midpoints (lines
+    closer than a cell, a few per cent of points), which a searchsorted on the concatenated
+    bands settles.
     """
 
     def __init__(self, a: np.ndarray, b: np.ndarray, u_c: float, v_lo: float, v_hi: float,
@@ -357,49 +389,43 @@ class _LineTable:
         values = a[None, :] + (u_c * t / (1 - t))[:, None] * b[None, :]
         self.order = np.argsort(values, axis=1)
         srt = np.take_along_axis(values, self.order, axis=1)
-        self.mids = 0.5 * (srt[:, 1:] + srt[:, :-1])
-        self.u_c, self.n_bands = float(u_c), n_bands
-        self.v_lo, self.v_hi, self.cell = float(v_lo), float(v_hi), float(cell)
-        self.mmin = float(self.mids.min()) if self.mids.size else 0.0
-        self.span = float(np.ptp(self.mids)) + 4 * self.cell if self.mids.size else 1.0
-        self.flat = (self.mids - self.mmin + np.arange(n_bands)[:, None] * self.span).ravel()
-        self.cells = None
-
-    def index_cells(self) -> "_LineTable":
-        lo, cell = self.v_lo - self.cell, self.cell
-        n_v = int(np.ceil((self.v_hi + cell - lo) / cell))
-        mcell = np.clip(np.floor((self.mids - lo) / cell).astype(np.int64), 0, n_v - 1)
-        hist = np.bincount((mcell + np.arange(self.n_bands)[:, None] * n_v).ravel(),
-                           minlength=self.n_bands * n_v).reshape(self.n_bands, n_v)
-        below = (np.cumsum(hist, axis=1) - hist).ravel().astype(np.int32)
-        self.cells = (lo, n_v, below, hist.ravel() > 0)
-        return self
+        mids = 0.5 * (srt[:, 1:] + srt[:, :-1])
+        self.u_c, self.n_bands, self.cell = float(u_c), n_bands, float(cell)
+        self.mmin = float(mids.min()) if mids.size else 0.0
+        self.span = float(np.ptp(mids)) + 4 * self.cell if mids.size else 1.0
+        self.flat = (mids - self.mmin + np.arange(n_bands)[:, None] * self.span).ravel()
+        self.lo = float(v_lo) - self.cell
+        self.n_v = int(np.ceil((float(v_hi) - self.lo) / self.cell)) + 1
+        mcell = np.clip(np.floor((mids - self.lo) / self.cell).astype(np.int64), 0, self.n_v - 1)
+        mcell = (mcell + np.arange(n_bands)[:, None] * self.n_v).ravel()  # sorted: mids are
+        hist = np.bincount(mcell, minlength=n_bands * self.n_v).reshape(n_bands, self.n_v)
+        self.below = (np.cumsum(hist, axis=1) - hist).ravel().astype(np.int32)
+        first = np.flatnonzero(np.r_[True, mcell[1:] != mcell[:-1]]) if mcell.size else mcell
+        self.lowest = np.full(n_bands * self.n_v, np.inf)
+        self.lowest[mcell[first]] = mids.ravel()[first]
+        self.multi = hist.ravel() > 1
 
     def assign(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:
-        # in place and in 32 bits where it is safe: a 120k-point scan is labelled in ~2 ms
+        # in place and in 32 bits where it is safe: a 120k-point scan is labelled in a few ms
         t = u + self.u_c
         np.divide(u, t, out=t)
         t *= self.n_bands
         band = t.astype(np.int32)
         np.minimum(band, self.n_bands - 1, out=band)
-        if self.cells is None:
-            rank = np.empty(u.size, dtype=np.int32)
-            todo = np.arange(u.size)
-        else:
-            lo, n_v, below, ambiguous = self.cells
-            vc = v - lo
-            vc *= 1.0 / self.cell
-            cid = vc.astype(np.int32)
-            np.clip(cid, 0, n_v - 1, out=cid)
-            cid += band * np.int32(n_v)
-            rank = below[cid]
-            todo = np.flatnonzero(ambiguous[cid])
+        vc = v - self.lo
+        vc *= 1.0 / self.cell
+        cid = vc.astype(np.int32)
+        np.clip(cid, 0, self.n_v - 1, out=cid)
+        cid += band * np.int32(self.n_v)
+        rank = self.below.take(cid)  # take: faster than fancy indexing on one core
+        rank += self.lowest.take(cid) < v
+        todo = np.flatnonzero(self.multi.take(cid))
         bt = band[todo].astype(np.int64)
         query = np.clip(v[todo] - self.mmin, -self.cell, self.span - self.cell) + bt * self.span
         rank[todo] = np.searchsorted(self.flat, query) - bt * (self.order.shape[1] - 1)
         band *= np.int32(self.order.shape[1])
         band += rank
-        return self.order.ravel()[band].astype(np.int64)
+        return self.order.ravel().take(band)
 
 
 def _refine(xyz, axis, a, b, u_ref, b_scan, gap, grid, n_iter=6, trim=0.3, ridge=1e-4):
@@ -414,7 +440,7 @@ def _refine(xyz, axis, a, b, u_ref, b_scan, gap, grid, n_iter=6, trim=0.3, ridge
     previous = None
     for _ in range(n_iter):
         u, v = _line_coords(x, y, z, axis)
-        lab = _LineTable(a, b, *grid, n_bands=_FIT_BANDS).index_cells().assign(u, v)
+        lab = _LineTable(a, b, *grid, n_bands=_FIT_BANDS).assign(u, v)
         if previous is not None and np.array_equal(lab, previous):
             break  # converged: the same assignment gives the same lines
         previous = lab

@@ -41,6 +41,9 @@ def validate_points(points: np.ndarray, source: str = "points") -> np.ndarray:
                          f"{points.shape}")
     if points.shape[0] == 0:
         raise InputError(f"{source}: empty scan (no points)")
+    # one pass over a row sum first: NaN and inf survive a sum (inf - inf is NaN)
+    if np.isfinite(points[:, 0] + points[:, 1] + points[:, 2]).all():
+        return points
     bad = ~np.isfinite(points[:, :3]).all(axis=1)
     if bad.any():
         first = int(np.flatnonzero(bad)[0])

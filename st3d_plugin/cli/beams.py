@@ -9,8 +9,9 @@ import io
 import json
 import os
 import sys
+from functools import partial
 from pathlib import Path
-from typing import List, Optional, Tuple
+from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 
@@ -19,6 +20,7 @@ from st3d_plugin.beams.labelling import label_beams
 from st3d_plugin.beams.plan import Stage, parse_mode, plan_stages
 from st3d_plugin.beams.pointio import FORMATS, point_format, read_points, write_points
 from st3d_plugin.beams.profiles import available_profiles, load_profile
+from st3d_plugin.beams.sensor_labeller import SensorLabeller
 from st3d_plugin.beams.stats import aggregate, scan_stats
 from st3d_plugin.errors import InputError
 from st3d_plugin.fileio import atomic_write_bytes, atomic_write_text
@@ -57,6 +59,15 @@ def _scan_files(paths: List[str], fmt: str) -> List[Tuple[Path, Path]]:
     return found
 
 
+def _sensor_labeller(files: List[Tuple[Path, Path]], beams: int,
+                     args: argparse.Namespace) -> SensorLabeller:
+    """One labeller for a folder of one sensor's scans: the default method is fitted once, on
+    the folder's first scan (sorted), and checked on every scan."""
+    first, rel = files[0]
+    return SensorLabeller(beams, args.method, reference=partial(read_points, first, args.format),
+                          reference_name=rel.as_posix(), seed=args.seed)
+
+
 def _add_common(parser: argparse.ArgumentParser, beams_required: bool = False) -> None:
     parser.add_argument("--format", choices=sorted(FORMATS), default="kitti")
     parser.add_argument("--beams", type=int, required=beams_required, default=None,
@@ -80,11 +91,13 @@ def cmd_label(args: argparse.Namespace) -> int:
 def cmd_stats(args: argparse.Namespace) -> int:
     min_range = EGO_RANGE_M[args.format] if args.min_range is None else args.min_range
     per_frame = []
-    for path, _ in _scan_files(args.paths, args.format):
+    files = _scan_files(args.paths, args.format)
+    labeller = _sensor_labeller(files, _beams(args), args)
+    for path, _ in files:
         points = read_points(path, args.format)
         points = points[np.hypot(points[:, 0], points[:, 1]) > min_range]
-        labels = label_beams(points, _beams(args), args.method, ring=_ring(points, args.format),
-                             seed=args.seed, source=str(path))
+        labels = labeller.labels(points, ring=_ring(points, args.format), seed=args.seed,
+                                 source=str(path))
         per_frame.append(scan_stats(points, labels, str(path)))
     result = {**aggregate(per_frame), "method": args.method, "min_range_m": min_range}
     if args.json:
@@ -113,20 +126,33 @@ def _stage(args: argparse.Namespace) -> Tuple[Stage, int]:
     return parse_mode(args.mode, beams), beams
 
 
-def _downsample_one(job: Tuple[str, str, str, Stage, str, int]) -> str:
-    """One frame, for the Pool: read, label, downsample, write atomically."""
-    src, dst, fmt, stage, method, seed = job
+_WORKER: Dict[str, SensorLabeller] = {}  # this process's labeller, set by _init_worker
+
+
+def _init_worker(labeller: SensorLabeller) -> None:
+    _WORKER["labeller"] = labeller
+
+
+def _downsample_one(job: Tuple[str, str, str, Stage, int]) -> bool:
+    """One frame, for the Pool: read, label, downsample, write atomically. True when the
+    folder's beam model did not cover the frame and it was fitted on its own."""
+    src, dst, fmt, stage, seed = job
+    labeller = _WORKER["labeller"]
+    refits = labeller.refits
     points = read_points(src, fmt)
-    keep = downsample_mask(points, stage, stage.source_beams, method=method,
-                           ring=_ring(points, fmt), seed=seed, source=src)
+    labels = labeller.labels(points, ring=_ring(points, fmt), seed=seed, source=src)
+    keep = downsample_mask(points, stage, stage.source_beams, labels=labels, seed=seed,
+                           source=src)
     write_points(dst, points[keep])
-    return dst
+    return labeller.refits > refits
 
 
-def _manifest(args: argparse.Namespace, stage: Stage, beams: int) -> dict:
+def _manifest(args: argparse.Namespace, stage: Stage, beams: int,
+              labeller: SensorLabeller) -> dict:
     return {"command": "st3d-ld beams downsample", "format": args.format, "source_beams": beams,
             "mode": stage.name, "beam_stride": stage.beam_stride,
-            "point_stride": stage.point_stride, "method": args.method, "seed": args.seed}
+            "point_stride": stage.point_stride, "method": args.method, "seed": args.seed,
+            "labelling": labeller.describe()}
 
 
 def cmd_downsample(args: argparse.Namespace) -> int:
@@ -136,7 +162,8 @@ def cmd_downsample(args: argparse.Namespace) -> int:
     files = _scan_files([args.src], args.format)
     dst = Path(args.output)
     manifest_path = dst / MANIFEST
-    manifest = _manifest(args, stage, beams)
+    labeller = _sensor_labeller(files, beams, args)
+    manifest = _manifest(args, stage, beams, labeller)
     if manifest_path.is_file() and not args.overwrite:
         try:
             previous = json.loads(manifest_path.read_text())
@@ -160,23 +187,32 @@ def cmd_downsample(args: argparse.Namespace) -> int:
         if out.is_file():
             skipped += 1
             continue
-        jobs.append((str(src), str(out), args.format, stage, args.method,
-                     frame_seed(rel.as_posix(), args.seed)))
+        jobs.append((str(src), str(out), args.format, stage, frame_seed(rel.as_posix(), args.seed)))
     bar = tqdm(total=len(jobs), desc=f"downsample {stage.name}", unit="frame", file=sys.stderr,
                disable=args.quiet)
+    if jobs:
+        labeller.fit()  # once here, then shipped to every worker
+    refitted = 0
     if args.workers > 1 and len(jobs) > 1:
         from multiprocessing import get_context
 
-        with get_context("spawn").Pool(min(args.workers, len(jobs))) as pool:
-            for _ in pool.imap_unordered(_downsample_one, jobs):
+        with get_context("spawn").Pool(min(args.workers, len(jobs)), initializer=_init_worker,
+                                       initargs=(labeller,)) as pool:
+            for refit in pool.imap_unordered(_downsample_one, jobs):
+                refitted += refit
                 bar.update()
     else:
+        _init_worker(labeller)
         for job in jobs:
-            _downsample_one(job)
+            refitted += _downsample_one(job)
             bar.update()
     bar.close()
     print(f"{dst}: {len(jobs)} frames written, {skipped} already done ({stage.name} from {beams} "
           "beams)")
+    if refitted:
+        print(f"{dst}: {refitted} frames were not covered by the beam model of "
+              f"{labeller.reference_name} (another sensor or mounting?) and were labelled by a "
+              "fit of their own")
     return 0
 
 

@@ -10,22 +10,25 @@ Each scan is range-masked, shuffled and voxelised on its own by the wrapped data
 The student sample keeps the standard keys; the teacher's sample sits under ``teacher``. The
 teacher reads the full scan, or a denser pseudo scan (``teacher_stage``: stage j-1 of a
 progressive chain). Beam labels come from the ring sidecar when ``beam_labels='ring'`` and the
-frame has one, else from the named labeller (``default`` without a sidecar). The stride pick is
+frame has one, else from the named labeller (``default`` without a sidecar; fitted once on the
+split's first frame and checked per frame, see ``SensorLabeller``). The stride pick is
 seeded by ``frame_seed(frame_id, seed)``, so a frame's pseudo scan is the same in every epoch,
 worker and run. The dataset modules stay numpy only; torch is imported in the collation only.
 """
 from __future__ import annotations
 
 import json
+from functools import partial
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Dict, List, Mapping, Optional, Sequence
 
 import numpy as np
 
 from st3d_plugin.beams.downsample import frame_seed, select_points
-from st3d_plugin.beams.labelling import METHOD_ALIASES, METHODS, label_beams, ring_beams
+from st3d_plugin.beams.labelling import METHOD_ALIASES, METHODS, ring_beams
 from st3d_plugin.beams.plan import Stage
 from st3d_plugin.beams.pointio import read_points
+from st3d_plugin.beams.sensor_labeller import SensorLabeller
 from st3d_plugin.data.augmentation import AugmentationRecord
 from st3d_plugin.data.kitti_dataset import KittiDataset, PathLike, fov_mask
 from st3d_plugin.data.processor import take_points
@@ -88,6 +91,12 @@ class MiddleDomainDataset:
         self.beam_labels = beam_labels
         self.with_teacher = with_teacher
         self.seed = int(seed)
+        # the default labeller is fitted once, on the split's first frame, and checked per frame
+        first = min(base.frame_ids) if len(base) else None
+        self.labeller = SensorLabeller(
+            stage.source_beams, "default" if beam_labels == "ring" else beam_labels,
+            reference=None if first is None else partial(base.get_lidar, first),
+            reference_name=f"frame {first}", seed=self.seed)
         used = {stage.name: stage}
         if teacher_stage is not None:
             used[teacher_stage.name] = teacher_stage
@@ -152,9 +161,8 @@ class MiddleDomainDataset:
         source = f"frame {frame_id}"
         if self.beam_labels == "ring" and ring is not None:
             return ring_beams(ring, self.stage.source_beams, len(raw), source)
-        method = "default" if self.beam_labels == "ring" else self.beam_labels
-        return label_beams(raw, self.stage.source_beams, method, ring=ring,
-                           seed=frame_seed(frame_id, self.seed), source=source)
+        return self.labeller.labels(raw, ring=ring, seed=frame_seed(frame_id, self.seed),
+                                    source=source)
 
     def _pseudo_scans(self, frame_id: str, stages: Sequence[Stage]) -> Dict[str, Dict[str, Any]]:
         """Per stage, the kept raw rows (and ring) before the FOV filter and augmentation."""
