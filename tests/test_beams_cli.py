@@ -192,3 +192,23 @@ def test_beam_commands_do_not_import_torch(scans, tmp_path):
     assert help_run.returncode == 0 and "downsample" in help_run.stdout
     assert "torch" not in {line.split("|")[-1].strip().split(".")[0]
                            for line in help_run.stderr.splitlines() if "|" in line}
+
+
+def test_downsample_of_a_kitti_root_links_the_rest_of_it(capsys, scans, tmp_path):
+    (scans / "ImageSets").mkdir()
+    (scans / "ImageSets" / "val.txt").write_text("000000\n")
+    (scans / "training" / "calib").mkdir()
+    (scans / "training" / "calib" / "000000.txt").write_text("P2: 1\n")
+    dst = tmp_path / "kitti_16s"
+    code, out, _ = run(capsys, "downsample", scans, "--mode", "16*", "--output", dst,
+                       "--workers", 1, "--quiet")
+    assert code == 0 and "linked ImageSets, training/calib" in out
+    assert (dst / "ImageSets").is_symlink() and (dst / "training" / "calib").is_symlink()
+    assert (dst / "ImageSets" / "val.txt").read_text() == "000000\n"
+    assert not (dst / "training" / "velodyne").is_symlink()  # the thinned scans themselves
+    assert not (dst / "training" / "label_2").exists()  # SRC has none: nothing to link
+    code, out, _ = run(capsys, "downsample", scans, "--mode", "16*", "--output", dst, "--quiet")
+    assert code == 0 and "linked" not in out  # links already there are left alone
+    bare = tmp_path / "bare"
+    run(capsys, "downsample", scans, "--mode", "16*", "--output", bare, "--quiet", "--no-links")
+    assert not (bare / "ImageSets").exists()

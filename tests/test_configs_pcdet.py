@@ -11,12 +11,13 @@ import yaml
 from st3d_plugin.beams.plan import parse_mode, plan_stages
 from st3d_plugin.beams.profiles import load_profile
 from st3d_plugin.config import BASE_KEY, CONFIG_ROOT, _resolve_base, load_config
+from st3d_plugin.integrations.st3d_kitti_configs import KITTI_MODELS, KITTI_MODES, config_name
 
 ALL_CONFIGS = sorted(CONFIG_ROOT.rglob("*.yaml"))
 PCDET = CONFIG_ROOT / "pcdet"
 LEAVES = sorted(p for p in PCDET.rglob("*.yaml") if "ST3D_BASE" in load_config(p))
 
-DETECTORS = {"pointpillar": "pointpillar", "secondiou": "second_iou", "pvrcnn": "pv_rcnn"}
+DETECTORS = KITTI_MODELS  # our detector names -> ST3D's cfgs/kitti_models/ files
 KITTI_STAGES = {"32": ["32"], "32s": ["32*"], "16": ["32", "16"], "16s": ["32", "16*"]}
 PAPER_DISTILL = {"LOSS_WEIGHT": 1.0, "MIMIC_REGION": "roi", "ROI_PER_IMAGE": 128, "FG_RATIO": 0.5,
                  "REG_FG_THRESH": 0.55, "NMS_PRE_MAXSIZE": 9000, "NMS_POST_MAXSIZE": 512,
@@ -53,7 +54,8 @@ def test_every_config_loads_and_resolves_its_base(path: Path) -> None:
 def test_the_paper_settings_are_all_there() -> None:
     names = {_name(p) for p in LEAVES}
     expected = {f"pcdet/waymo_nuscenes/{d}_{v}.yaml" for d in DETECTORS for v in ("ld", "ld_st3d")}
-    expected |= {f"pcdet/kitti/{d}_ld_{m}.yaml" for d in DETECTORS for m in KITTI_STAGES}
+    expected |= {f"pcdet/kitti/{d}_ld{v}_{m}.yaml" for d in DETECTORS for m in KITTI_STAGES
+                 for v in ("", "_st3d")}
     assert names == expected
 
 
@@ -118,10 +120,16 @@ def test_kitti(detector: str, mode: str) -> None:
     final = parse_mode(ld.STAGES[-1], 64)
     assert final.point_stride == (2 if mode.endswith("s") else 1)
     assert (cfg.PAPER_RESULT is not None) == (detector == "pointpillar")
+    assert KITTI_MODES[mode] == ld.STAGES[-1]  # the thinned copy's mode is the last stage's
+    # with ST3D: the same stages, then self-training under the config --kitti-configs writes
+    with_st3d = load_config(PCDET / "kitti" / f"{detector}_ld_st3d_{mode}.yaml")
+    assert with_st3d.ST3D_BASE == config_name(detector, mode)
+    assert with_st3d.PRETRAIN_ST3D_CFG == cfg.ST3D_BASE
+    assert with_st3d.LIDAR_DISTILL == ld and with_st3d.PAPER_RESULT is None
 
 
 def test_st3d_base_finds_the_waymo_nuscenes_config_unambiguously() -> None:
     """What the adapter does without --pretrain_cfg: match (PRETRAIN_METHOD, ST3D_BASE)."""
     keys = [(load_config(p).PRETRAIN_METHOD, load_config(p).ST3D_BASE)
-            for p in LEAVES if p.parent.name == "waymo_nuscenes"]
-    assert len(keys) == len(set(keys)) == 6
+            for p in LEAVES if p.parent.name == "waymo_nuscenes" or "_st3d_" in p.name]
+    assert len(keys) == len(set(keys)) == 6 + 12

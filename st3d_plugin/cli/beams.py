@@ -68,6 +68,27 @@ def _sensor_labeller(files: List[Tuple[Path, Path]], beams: int,
                           reference_name=rel.as_posix(), seed=args.seed)
 
 
+KITTI_LINKED = ("ImageSets", "training/calib", "training/label_2", "training/image_2",
+                "training/planes", "kitti_infos_train.pkl", "kitti_infos_val.pkl",
+                "kitti_infos_trainval.pkl", "kitti_infos_test.pkl")
+
+
+def _link_kitti_root(src: Path, dst: Path) -> List[str]:
+    """Symlinks from DST to the rest of a KITTI root SRC (split files, calib, labels, images,
+    road planes, pcdet's info files), so that ST3D reads DST as a KITTI root of the thinned
+    scans. The infos hold no points that the target or evaluation use; the ground-truth
+    database (64-beam objects) is not linked. Existing paths are left alone."""
+    linked = []
+    for rel in KITTI_LINKED:
+        target, link = (src / rel).resolve(), dst / rel
+        if not target.exists() or link.exists() or link.is_symlink():
+            continue
+        link.parent.mkdir(parents=True, exist_ok=True)
+        link.symlink_to(target, target_is_directory=target.is_dir())
+        linked.append(rel)
+    return linked
+
+
 def _add_common(parser: argparse.ArgumentParser, beams_required: bool = False) -> None:
     parser.add_argument("--format", choices=sorted(FORMATS), default="kitti")
     parser.add_argument("--beams", type=int, required=beams_required, default=None,
@@ -209,6 +230,12 @@ def cmd_downsample(args: argparse.Namespace) -> int:
     bar.close()
     print(f"{dst}: {len(jobs)} frames written, {skipped} already done ({stage.name} from {beams} "
           "beams)")
+    src_root = Path(args.src)
+    if (src_root / "training" / "velodyne").is_dir() and not args.no_links:
+        linked = _link_kitti_root(src_root, dst)
+        if linked:
+            print(f"{dst}: linked {', '.join(linked)} from {src_root}: a KITTI root of the "
+                  "thinned scans")
     if refitted:
         print(f"{dst}: {refitted} frames were not covered by the beam model of "
               f"{labeller.reference_name} (another sensor or mounting?) and were labelled by a "
@@ -275,6 +302,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--output", required=True)
     p.add_argument("--workers", type=int, default=max(1, min(4, os.cpu_count() or 1)))
     p.add_argument("--overwrite", action="store_true")
+    p.add_argument("--no-links", action="store_true",
+                   help="for a KITTI root SRC, do not link its ImageSets, calib, labels, images "
+                        "and planes into DST")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_downsample)
 

@@ -1,5 +1,7 @@
-"""``st3d-ld patch ST3D_DIR [--revert | --check]``: add ``--pretrain`` to an ST3D checkout's
-tools/train.py, take it out again, or say whether it is there. See patches/README.md.
+"""``st3d-ld patch ST3D_DIR [--revert | --check] [--kitti-configs]``: add ``--pretrain`` to an
+ST3D checkout's tools/train.py, take it out again, or say whether it is there; with
+``--kitti-configs`` also write (or remove) the KITTI -> thinned-KITTI self-training configs. See
+patches/README.md.
 
 Exit codes: 0 done (``--check``: applied), 1 ``--check`` found it not applied or outdated,
 2 the checkout cannot be patched (the message names the file and the missing anchor).
@@ -8,8 +10,20 @@ from __future__ import annotations
 
 import argparse
 
+from st3d_plugin.integrations.st3d_kitti_configs import (CONFIG_DIR, remove_kitti_configs,
+                                                        write_kitti_configs)
 from st3d_plugin.integrations.st3d_patch import (APPLIED, OUTDATED, TARGET_COMMIT, TARGET_REPO,
                                                  apply_patch, check_patch, revert_patch)
+
+
+def _kitti_configs(args: argparse.Namespace) -> None:
+    results = remove_kitti_configs(args.st3d_dir) if args.revert else \
+        write_kitti_configs(args.st3d_dir)
+    counts: dict = {}
+    for result in results:
+        counts[result.status] = counts.get(result.status, 0) + 1
+    summary = ", ".join(f"{n} {status}" for status, n in sorted(counts.items()))
+    print(f"{args.st3d_dir}/tools/{CONFIG_DIR}: {summary}")
 
 
 def cmd_patch(args: argparse.Namespace) -> int:
@@ -26,6 +40,8 @@ def cmd_patch(args: argparse.Namespace) -> int:
                 else "applied (replacing an outdated version)" if result.before == OUTDATED
                 else "applied")
     print(f"{result.path}: {verb}")
+    if args.kitti_configs:
+        _kitti_configs(args)
     return 0
 
 
@@ -41,4 +57,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     action.add_argument("--revert", action="store_true", help="remove the inserted blocks")
     action.add_argument("--check", action="store_true",
                         help="report applied / not applied / outdated; writes nothing")
+    parser.add_argument("--kitti-configs", action="store_true",
+                        help=f"also write tools/{CONFIG_DIR}/<detector>_st3d_<mode>.yaml, ST3D "
+                        "self-training on KITTI thinned to 32, 32*, 16, 16* (with --revert: "
+                        "remove them)")
     parser.set_defaults(func=cmd_patch)

@@ -1,0 +1,5 @@
+# PV-RCNN, KITTI 64 -> 32: LiDAR Distillation, then ST3D self-training on KITTI thinned to 32 with
+# the config that `st3d-ld patch ST3D_DIR --kitti-configs` writes into the checkout.
+_BASE_CONFIG_: pvrcnn_ld_32.yaml
+ST3D_BASE: cfgs/kitti-ld_models/pvrcnn_st3d_32.yaml
+PAPER_RESULT: null  # the official repo publishes no KITTI LD + ST3D result

@@ -1,0 +1,5 @@
+# SECOND-IoU, KITTI 64 -> 16: LiDAR Distillation, then ST3D self-training on KITTI thinned to 16 with
+# the config that `st3d-ld patch ST3D_DIR --kitti-configs` writes into the checkout.
+_BASE_CONFIG_: secondiou_ld_16.yaml
+ST3D_BASE: cfgs/kitti-ld_models/secondiou_st3d_16.yaml
+PAPER_RESULT: null  # the official repo publishes no KITTI LD + ST3D result
