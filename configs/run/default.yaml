@@ -1,9 +1,7 @@
 # The main job, `st3d-ld run`: the paper's single-dataset setting, KITTI-like 64 -> 16*, one seed,
 # direct transfer / ST3D / LD / LD + ST3D in one table. Sized for <= 20 minutes on 2 free CPU
 # cores including simulating the `small` kitti_like preset (300 + 100 frames, about 2 min):
-# short schedules, which the table's caption states. The source model and LD train on the first
-# 200 source frames (300 took 19:28 of the 20 minutes on 2026-12-16, too little margin on a
-# machine whose speed drifts by 1.5x). Measured step costs on 2 free cores (batch
+# short schedules, which the table's caption states. Measured step costs on 2 free cores (batch
 # 4): a training step 1.2 s, a distillation step 2.1 s, a self-training step 2.0 s; the COST
 # rates below are those, per frame (they only feed the step headers' estimates).
 # `st3d-ld run --methods source_val oracle` adds the source model on its own val split and the
@@ -13,7 +11,7 @@ SIM_SIZE: small
 SETTINGS: [kitti_16s]
 METHODS: [direct, st3d, ld, ld_st3d]
 SEEDS: [0]
-FRAMES: {SOURCE_TRAIN: 200, TARGET_TRAIN: 80, VAL: null}   # null: every frame of the split
+FRAMES: {SOURCE_TRAIN: null, TARGET_TRAIN: 80, VAL: null}   # null: every frame of the split
 EPOCHS: {SOURCE: 5, LD_STAGE: 1, SELF_TRAIN: 2, ORACLE: 5}
 BATCH_SIZE: 4
 SET:
