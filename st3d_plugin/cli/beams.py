@@ -303,8 +303,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--workers", type=int, default=max(1, min(4, os.cpu_count() or 1)))
     p.add_argument("--overwrite", action="store_true")
     p.add_argument("--no-links", action="store_true",
-                   help="for a KITTI root SRC, do not link its ImageSets, calib, labels, images "
-                        "and planes into DST")
+                   help="for a KITTI root SRC, do not link its ImageSets, calib, labels, images, "
+                        "planes and pcdet info files into DST")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_downsample)
 
