@@ -36,10 +36,9 @@ def _merge(base: dict, override: Mapping) -> dict:
     return merged
 
 
-def _load_raw(path: Path, chain: tuple[Path, ...] = ()) -> dict:
-    path = path.resolve()
-    if path in chain:
-        raise InputError(f"{path}: {BASE_KEY} cycle through {' -> '.join(map(str, chain))}")
+def read_yaml_mapping(path: Path) -> dict:
+    """One YAML file as a dict (an empty file is {}), read with ``yaml.safe_load``; an
+    unreadable file, bad YAML or a non-mapping is an InputError naming the file."""
     try:
         text = path.read_text()
     except OSError as exc:
@@ -50,7 +49,14 @@ def _load_raw(path: Path, chain: tuple[Path, ...] = ()) -> dict:
         raise InputError(f"{path}: not valid YAML ({exc})") from exc
     if not isinstance(raw, dict):
         raise InputError(f"{path}: a config must be a mapping, got {type(raw).__name__}")
-    return _resolve_nested(raw, path, chain + (path,))
+    return raw
+
+
+def _load_raw(path: Path, chain: tuple[Path, ...] = ()) -> dict:
+    path = path.resolve()
+    if path in chain:
+        raise InputError(f"{path}: {BASE_KEY} cycle through {' -> '.join(map(str, chain))}")
+    return _resolve_nested(read_yaml_mapping(path), path, chain + (path,))
 
 
 def _resolve_nested(node: dict, path: Path, chain: tuple[Path, ...]) -> dict:

@@ -20,9 +20,13 @@ def _check_num_beams(num_beams: int, n_points: int, source: str) -> None:
         raise InputError(f"{source}: {n_points} points are fewer than num_beams={num_beams}")
 
 
+def empty_beams(labels: np.ndarray, num_beams: int) -> np.ndarray:
+    """The beams (0 = lowest) that no point was given."""
+    return np.flatnonzero(np.bincount(labels, minlength=num_beams) == 0)
+
+
 def _check_no_empty_beams(labels: np.ndarray, num_beams: int, source: str, method: str) -> None:
-    used = np.bincount(labels, minlength=num_beams)
-    empty = np.flatnonzero(used == 0)
+    empty = empty_beams(labels, num_beams)
     if empty.size:
         raise InputError(f"{source}: method {method!r} left {empty.size} of num_beams={num_beams} "
                          f"beams empty (first: beam {int(empty[0])}); the scan cannot support "
@@ -170,13 +174,16 @@ class OffsetLineBeams:
         self.table_ = _LineTable(self.intercepts_, self.slopes_, *self.grid_)
         return self
 
+    def _check_fitted(self) -> None:
+        if not hasattr(self, "table_"):
+            raise InputError("OffsetLineBeams is not fitted: call fit (or fit_beam_model) first")
+
     def coverage(self, points: np.ndarray, labels: Optional[np.ndarray] = None) -> float:
         """Fraction of the points beyond ``min_range`` (every k-th, about ``n_sample``) lying
         within a quarter beam gap of their line: near 1 on the frames the lines were fitted
         on, lower on a scan they do not describe (about 0.5 for lines unrelated to it).
         ``labels``: this model's predictions for ``points``, if already made."""
-        if not hasattr(self, "table_"):
-            raise InputError("OffsetLineBeams is not fitted: call fit (or fit_beam_model) first")
+        self._check_fitted()
         step = max(points.shape[0] // self.n_sample, 1)
         sub = points[::step]
         u, v = _line_coords(sub[:, 0], sub[:, 1], sub[:, 2], self.axis_offset_)
@@ -190,8 +197,7 @@ class OffsetLineBeams:
     def predict(self, points: np.ndarray) -> np.ndarray:
         """Index (0 = lowest) of the nearest fitted line for every point (any frame of the
         sensor the lines were fitted on)."""
-        if not hasattr(self, "table_"):
-            raise InputError("OffsetLineBeams is not fitted: call fit (or fit_beam_model) first")
+        self._check_fitted()
         x, y, z = (points[:, i] for i in range(3))
         u, v = _line_coords(x, y, z, self.axis_offset_)
         return self.table_.assign(u, v)

@@ -17,8 +17,8 @@ from typing import Callable, Optional
 
 import numpy as np
 
-from st3d_plugin.beams.labelling import (METHOD_ALIASES, OffsetLineBeams, fit_beam_model,
-                                         label_beams)
+from st3d_plugin.beams.labelling import (METHOD_ALIASES, OffsetLineBeams, empty_beams,
+                                         fit_beam_model, label_beams)
 from st3d_plugin.beams.pointio import validate_points
 
 MIN_COVERAGE = 0.9
@@ -69,7 +69,7 @@ class SensorLabeller:
             validate_points(points, source)
             labels = self.model.predict(points)
             if (self.model.coverage(points, labels) >= self.min_coverage
-                    and np.bincount(labels, minlength=self.num_beams).all()):
+                    and not empty_beams(labels, self.num_beams).size):
                 return labels
             self.refits += 1  # not this sensor's geometry (or a beam went empty): fit the frame
         return label_beams(points, self.num_beams, self.method, ring=ring, seed=seed,

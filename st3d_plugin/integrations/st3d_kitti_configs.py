@@ -19,6 +19,7 @@ from typing import Dict, List
 
 import yaml
 
+from st3d_plugin.config import read_yaml_mapping
 from st3d_plugin.errors import InputError
 from st3d_plugin.fileio import atomic_write_text
 from st3d_plugin.integrations.st3d_patch import target_path
@@ -41,18 +42,6 @@ class ConfigResult:
 def config_name(detector: str, suffix: str) -> str:
     """The file's path under tools/, as ST3D's --cfg_file and our leaves' ST3D_BASE give it."""
     return f"{CONFIG_DIR}/{detector}_st3d_{suffix}.yaml"
-
-
-def _read_yaml(path: Path) -> dict:
-    try:
-        data = yaml.safe_load(path.read_text())
-    except OSError as exc:
-        raise InputError(f"{path}: cannot read ({exc.strerror})") from exc
-    except yaml.YAMLError as exc:
-        raise InputError(f"{path}: not valid YAML ({exc})") from exc
-    if not isinstance(data, dict):
-        raise InputError(f"{path}: expected a YAML mapping")
-    return data
 
 
 def render_config(source: dict, source_name: str, blocks: dict, suffix: str) -> str:
@@ -86,14 +75,14 @@ def write_kitti_configs(st3d_dir: os.PathLike | str) -> List[ConfigResult]:
     """Write the twelve configs (three detectors x four modes); refuses to replace a file that
     is not ours, and writes nothing when one of ST3D's kitti_models files is missing."""
     tools = target_path(st3d_dir).parent  # ST3D_DIR/tools, checked
-    blocks = _read_yaml(BLOCKS)
+    blocks = read_yaml_mapping(BLOCKS)
     sources: Dict[str, dict] = {}
     for detector, model in KITTI_MODELS.items():
         path = tools / "cfgs" / "kitti_models" / f"{model}.yaml"
         if not path.is_file():
             raise InputError(f"{path}: missing; the KITTI configs are made from ST3D's "
                              "cfgs/kitti_models/ files; nothing written")
-        sources[detector] = _read_yaml(path)
+        sources[detector] = read_yaml_mapping(path)
     rendered = {tools / config_name(detector, suffix):
                 render_config(sources[detector], f"cfgs/kitti_models/{model}.yaml", blocks, suffix)
                 for detector, model in KITTI_MODELS.items() for suffix in KITTI_MODES}
