@@ -230,8 +230,8 @@ _SLOPE_PRIOR = 0.3  # how strongly a zenith region's slope is tied to the scan-w
 
 
 def _quantiles(values: np.ndarray, qs: Sequence[float]) -> np.ndarray:
-    """np.quantile's default (linear) quantiles by one partition: np.quantile costs ~0.5 ms a
-    call whatever the size, several times the work on a fit's 8k-point samples."""
+    """np.quantile's default (linear) quantiles by one partition: np.quantile's fixed cost per
+    call is several times the work on a fit's 8k-point samples."""
     pos = np.asarray(qs, dtype=np.float64) * (values.size - 1)
     below = np.floor(pos).astype(np.int64)
     above = np.minimum(below + 1, values.size - 1)
@@ -385,7 +385,7 @@ class _LineTable:
     Bands are uniform in u / (u + u_c), so near points keep a band of their own. A (band,
     zenith-cell) table holds how many midpoints lie below each cell and the lowest midpoint in
     it: a point's rank is one comparison unless its cell holds two or more midpoints (lines
-    closer than a cell, a few per cent of points), which a searchsorted on the concatenated
+    closer than a cell: few points), which a searchsorted on the concatenated
     bands settles.
     """
 
