@@ -13,12 +13,17 @@ $(BIN)/st3d-ld: setup.py
 	$(BIN)/pip install --quiet -e '.[test]'
 	touch $@
 
+# the tests also run ST3D's own tools on the CPU (tests/test_st3d_real.py): its extra packages
+$(VENV)/.st3d-cpu: $(BIN)/st3d-ld
+	$(BIN)/pip install --quiet -e '.[test,st3d-cpu]'
+	touch $@
+
 venv: $(BIN)/st3d-ld
 
 run: venv
 	$(BIN)/st3d-ld run
 
-test: venv
+test: venv $(VENV)/.st3d-cpu
 	$(BIN)/python -m pytest -q tests
 
 clean:

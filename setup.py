@@ -10,7 +10,7 @@ setup(
     python_requires=">=3.9",
     # torch is pinned by the Makefile (CPU wheel); GPU users install their own build first.
     install_requires=[
-        "torch>=1.13",  # torch.load(weights_only=True)
+        "torch>=1.13",  # torch.load(weights_only=True); numpy values in checkpoints need 2.5
         "numpy>=1.23",
         "scikit-learn>=1.2",
         "scipy>=1.9",  # Hungarian matching of ST3D's bipartite ensemble (comes with scikit-learn)
@@ -21,6 +21,11 @@ setup(
         "tqdm>=4.60",
         "matplotlib>=3.6",
     ],
-    extras_require={"test": ["pytest>=7", "pytest-timeout>=2"]},
+    extras_require={
+        "test": ["pytest>=7", "pytest-timeout>=2"],
+        # ST3D's own tools on a machine without CUDA (`st3d-ld patch --cpu`, `st3d-ld smoke`):
+        # spconv 2's CPU build, numba for ST3D's KITTI evaluation, and what ST3D itself imports
+        "st3d-cpu": ["spconv==2.3.8", "numba>=0.57", "tensorboardX>=2.6", "scikit-image>=0.19"],
+    },
     entry_points={"console_scripts": ["st3d-ld=st3d_plugin.cli.main:main"]},
 )

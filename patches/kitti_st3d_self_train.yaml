@@ -1,28 +1,27 @@
 # ST3D self-training on KITTI thinned to a pseudo low-beam sensor: the blocks that
-# `st3d-ld patch ST3D_DIR --kitti-configs` adds to a copy of the checkout's own
+# `st3d-ld patch ST3D_DIR --kitti-configs` adds to the Car-only copy of the checkout's own
 # cfgs/kitti_models/<detector>.yaml, written as tools/cfgs/kitti-ld_models/<detector>_st3d_<mode>.yaml
 # (docs/st3d_integration.md, "KITTI 64 -> 32, 32*, 16, 16*"). ST3D ships no KITTI -> KITTI
 # self-training config: its own are cross-dataset (da-waymo-kitti_models, ...).
 #
 # DATA_CONFIG_TAR is KITTI again, read from the thinned copy that `st3d-ld beams downsample
 # data/kitti --mode <mode> --output data/kitti_<mode>` writes (scans thinned, ImageSets, calib,
-# labels, images, planes and pcdet's kitti_infos_*.pkl linked). ST3D's train.py then
-# self-trains on its train split and evaluates on its val split, and test.py evaluates any
-# checkpoint (the source model, the LD student) on it: the paper's "KITTI val thinned to the
-# target mode". {mode} in DATA_PATH is the file's mode (32, 32s, 16, 16s).
+# labels, images, planes and pcdet's kitti_infos_*.pkl linked). The writer starts it from the
+# model's own DATA_CONFIG without its augmentation (same _BASE_CONFIG_, point-cloud range and
+# voxelisation, so the target's grid is the one the model is built for) and applies this block
+# over it. ST3D's train.py then self-trains on its train split and evaluates on its val split,
+# and test.py evaluates any checkpoint (the source model, the LD student) on it: the paper's
+# "KITTI val thinned to the target mode". {mode} in DATA_PATH is the file's mode (32, 32s, 16, 16s).
 #
 # SELF_TRAIN and OPTIMIZATION follow ST3D's da-waymo-kitti_models/secondiou_st3d/
-# secondiou_st3d_car.yaml (the paper's ST3D on a KITTI target): score bands 0.6 / 0.2, pseudo
-# labels at epoch 0 and every 2 epochs, memory ensemble (consistency) with voting, curriculum
-# augmentation (scale 1.1), 30 epochs of adam_onecycle at 0.0015; one band per class of ST3D's
-# 3-class KITTI models.
+# secondiou_st3d_car.yaml (the paper's ST3D on a KITTI target, Car): score bands 0.6 / 0.2,
+# pseudo labels at epoch 0 and every 2 epochs, memory ensemble (consistency) with voting,
+# curriculum augmentation (scale 1.1), 30 epochs of adam_onecycle at 0.0015.
 DATA_CONFIG_TAR:
-    _BASE_CONFIG_: cfgs/dataset_configs/kitti_dataset.yaml
     DATA_PATH: '../data/kitti_{mode}'
     TARGET: True
     FOV_POINTS_ONLY: True
     USE_PSEUDO_LABEL: True
-    CLASS_NAMES: ['Car', 'Pedestrian', 'Cyclist']
     DATA_AUGMENTOR:
         # no ground-truth sampling: its database holds 64-beam objects
         DISABLE_AUG_LIST: ['placeholder']
@@ -63,8 +62,8 @@ SELF_TRAIN:
     TAR:
         USE_DATA: True
         LOSS_WEIGHT: 1.0
-    SCORE_THRESH: [0.6, 0.6, 0.6]
-    NEG_THRESH: [0.2, 0.2, 0.2]
+    SCORE_THRESH: [0.6]
+    NEG_THRESH: [0.2]
     UPDATE_PSEUDO_LABEL: [0]
     UPDATE_PSEUDO_LABEL_INTERVAL: 2
     INIT_PS: None

@@ -11,7 +11,8 @@ import yaml
 from st3d_plugin.beams.plan import parse_mode, plan_stages
 from st3d_plugin.beams.profiles import load_profile
 from st3d_plugin.config import BASE_KEY, CONFIG_ROOT, _resolve_base, load_config
-from st3d_plugin.integrations.st3d_kitti_configs import KITTI_MODELS, KITTI_MODES, config_name
+from st3d_plugin.integrations.st3d_kitti_configs import (KITTI_MODELS, KITTI_MODES, config_name,
+                                                        source_config_name)
 
 ALL_CONFIGS = sorted(CONFIG_ROOT.rglob("*.yaml"))
 PCDET = CONFIG_ROOT / "pcdet"
@@ -112,11 +113,12 @@ def test_waymo_nuscenes(detector: str) -> None:
 @pytest.mark.parametrize("mode", KITTI_STAGES)
 def test_kitti(detector: str, mode: str) -> None:
     cfg = load_config(PCDET / "kitti" / f"{detector}_ld_{mode}.yaml")
-    assert cfg.ST3D_BASE == cfg.PRETRAIN_ST3D_CFG == f"cfgs/kitti_models/{DETECTORS[detector]}.yaml"
+    # the Car-only source config --kitti-configs writes (gt_sampling off there), as PAPER_RESULT
+    assert cfg.ST3D_BASE == cfg.PRETRAIN_ST3D_CFG == source_config_name(detector)
     ld = cfg.LIDAR_DISTILL
     assert (ld.SOURCE_PROFILE, ld.STAGE_EPOCHS, list(ld.STAGES)) == (
         "kitti_hdl64e", 80, KITTI_STAGES[mode])
-    assert list(ld.PCDET_SET) == ["DATA_CONFIG.DATA_AUGMENTOR.DISABLE_AUG_LIST", "['gt_sampling']"]
+    assert list(ld.PCDET_SET) == []
     final = parse_mode(ld.STAGES[-1], 64)
     assert final.point_stride == (2 if mode.endswith("s") else 1)
     assert (cfg.PAPER_RESULT is not None) == (detector == "pointpillar")

@@ -9,8 +9,8 @@ import torch
 
 from engine_toys import ToyModel
 from st3d_plugin.engine.checkpoint import (load_checkpoint, load_model_state, newest_checkpoint,
-                                           prune_checkpoints, rng_state, save_checkpoint,
-                                           set_rng_state)
+                                           numpy_scalar_globals, prune_checkpoints, rng_state,
+                                           save_checkpoint, set_rng_state)
 from st3d_plugin.errors import InputError
 
 
@@ -68,3 +68,32 @@ def test_weights_of_another_model_are_an_input_error(tmp_path):
     save_checkpoint(tmp_path / "linear.pth", torch.nn.Linear(2, 1).state_dict())
     with pytest.raises(InputError, match="linear.pth: weights do not fit this model"):
         load_weights(ToyModel(), tmp_path / "linear.pth")
+
+
+def test_numpy_scalars_of_an_optimiser_state_are_read_and_nothing_else(tmp_path):
+    """OpenPCDet's adam_onecycle keeps its learning rate and momenta as numpy float64s."""
+    path = tmp_path / "pcdet.pth"
+    torch.save({"model_state": ToyModel().state_dict(),
+                "optimizer_state": {"lr": np.float64(0.003), "moms": (np.float64(0.95), 0.85),
+                                    "step": np.int64(4), "flag": np.bool_(True)}}, path)
+    with pytest.raises(Exception, match="numpy"):
+        torch.load(path, weights_only=True)  # what the plain weights-only read says
+    state = load_checkpoint(path)
+    assert state["optimizer_state"]["lr"] == 0.003 and state["optimizer_state"]["step"] == 4
+    torch.save({"array": np.arange(3)}, tmp_path / "array.pth")  # arrays stay refused
+    with pytest.raises(InputError, match="array.pth: not a readable PyTorch checkpoint"):
+        load_checkpoint(tmp_path / "array.pth")
+
+
+def test_reading_keeps_what_the_process_allowed(tmp_path):
+    """torch's safe_globals context removes on exit what it added, even globals the process
+    allowed before (the pcdet CPU runtime allows numpy scalars for ST3D's own loads)."""
+    save_checkpoint(tmp_path / "a.pth", {"lr": np.float64(0.1)})
+    allowed = numpy_scalar_globals()
+    torch.serialization.add_safe_globals(allowed)
+    try:
+        load_checkpoint(tmp_path / "a.pth")
+        assert all(g in torch.serialization.get_safe_globals() for g in allowed)
+        torch.load(tmp_path / "a.pth", weights_only=True)
+    finally:
+        torch.serialization.clear_safe_globals()

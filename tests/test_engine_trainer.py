@@ -147,8 +147,8 @@ def test_resume_after_kill_equals_uninterrupted_run(tmp_path):
     for (name, a), b in zip(full.model.state_dict().items(), resumed.model.state_dict().values()):
         assert torch.equal(a, b), name
     state = load_checkpoint(tmp_path / "killed" / "checkpoint_epoch_3.pth")
-    assert state["epoch"] == 3 and state["it"] == 12 and state["hooks"] == {"0:CountingHook": {
-        "steps": 12}}
+    assert state["epoch"] == 3 and state["it"] == 12 and state["hooks"] == {
+        "0:CountingHook": {"steps": 12}, "1:PreciseBNHook": {}}
 
 
 def test_resume_with_other_hooks_is_an_input_error(tmp_path):

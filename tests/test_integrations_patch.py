@@ -1,8 +1,10 @@
-"""``st3d-ld patch`` on a self-written stand-in for ST3D's tools/train.py.
+"""``st3d-ld patch`` on self-written stand-ins for ST3D's tools/train.py and pcdet/__init__.py.
 
-The stand-in holds only the shape of the lines the patch anchors on (no ST3D code), and is small
-enough to run: the tests execute the patched file with fake registry and entry-point modules to
-check that the inserted code parses ``--pretrain`` and routes it as documented.
+The stand-ins hold only the shape of the lines the patch anchors on (no ST3D code), so the text
+work's edge cases (line endings, multi-line calls, broken markers, missing anchors) can be
+driven one by one, and small enough to run: the tests execute the patched train.py with a fake
+entry-point module to check that the inserted code parses ``--pretrain`` and routes it as
+documented. tests/test_st3d_real.py applies the same patch to the real ST3D checkout.
 """
 from __future__ import annotations
 
@@ -18,10 +20,11 @@ import pytest
 from st3d_plugin.cli.main import main as cli_main
 from st3d_plugin.errors import InputError
 from st3d_plugin.integrations import st3d_patch
-from st3d_plugin.integrations.st3d_patch import (APPLIED, BEGIN, END, ENTRY_ARGUMENTS, ENTRY_MODULE,
-                                                 INSERTIONS, NOT_APPLIED, OUTDATED, REGISTRY_MODULE,
-                                                 apply_patch, check_patch, render_block,
-                                                 revert_patch)
+from st3d_plugin.integrations.st3d_patch import (APPLIED, BEGIN, CPU_INSERTIONS, END,
+                                                 ENTRY_ARGUMENTS, ENTRY_MODULE, INSERTIONS,
+                                                 NOT_APPLIED, OUTDATED, OWN_FILE, PCDET_METHODS,
+                                                 VERSION_MARKER, apply_patch, check_patch,
+                                                 render_block, revert_patch)
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -57,6 +60,16 @@ def main(argv=None):
 '''
 
 
+SYNTHETIC_PCDET_INIT = '''\
+"""Stand-in for pcdet/__init__.py: the version import the CPU block goes before."""
+import subprocess
+
+from .version import __version__
+
+__all__ = ['__version__']
+'''
+
+
 def make_checkout(root: Path, text: str = SYNTHETIC_TRAIN, newline: str = "\n") -> Path:
     tools = root / "tools"
     tools.mkdir(parents=True)
@@ -78,12 +91,17 @@ def load_module(path: Path) -> types.ModuleType:
     return module
 
 
+def make_pcdet(root: Path, text: str = SYNTHETIC_PCDET_INIT) -> Path:
+    (root / "pcdet").mkdir(parents=True, exist_ok=True)
+    path = root / "pcdet" / "__init__.py"
+    path.write_text(text)
+    return path
+
+
 @pytest.fixture()
 def plugin_stubs(monkeypatch: pytest.MonkeyPatch) -> dict:
-    """Fake registry and entry point; ``calls`` records each entry-point call's keywords."""
+    """A fake entry point; ``calls`` records each entry-point call's keywords."""
     record = {"calls": [], "returns": "pretrained.pth"}
-    registry = types.ModuleType(REGISTRY_MODULE)
-    registry.available_methods = lambda: ["source", "sn", "lidar_distill", "third_party"]
     entry = types.ModuleType(ENTRY_MODULE)
 
     def pretrain(**kwargs):
@@ -91,14 +109,13 @@ def plugin_stubs(monkeypatch: pytest.MonkeyPatch) -> dict:
         return record["returns"]
 
     entry.pretrain = pretrain
-    monkeypatch.setitem(sys.modules, REGISTRY_MODULE, registry)
     monkeypatch.setitem(sys.modules, ENTRY_MODULE, entry)
     return record
 
 
 def test_apply_inserts_both_blocks_and_is_idempotent(checkout: Path) -> None:
     path = checkout / "tools" / "train.py"
-    result = apply_patch(checkout)
+    (result,) = apply_patch(checkout)
     assert (result.before, result.after, result.changed) == (NOT_APPLIED, APPLIED, True)
     patched = path.read_text()
     assert patched.count(BEGIN) == 2 and patched.count(END) == 2
@@ -110,7 +127,7 @@ def test_apply_inserts_both_blocks_and_is_idempotent(checkout: Path) -> None:
     assert lines[second + len(INSERTIONS[1].body) + 2] == "    if args.pretrained_model is not None:"
     compile(patched, str(path), "exec")
 
-    again = apply_patch(checkout)
+    (again,) = apply_patch(checkout)
     assert (again.before, again.changed) == (APPLIED, False)
     assert path.read_text() == patched
 
@@ -121,11 +138,12 @@ def test_revert_restores_bytes_and_permissions(checkout: Path) -> None:
     original = path.read_bytes()
     apply_patch(checkout)
     assert stat.S_IMODE(path.stat().st_mode) == 0o640
-    result = revert_patch(checkout)
+    result, version = revert_patch(checkout)
     assert (result.before, result.after) == (APPLIED, NOT_APPLIED)
+    assert (version.before, version.changed) == (NOT_APPLIED, False)  # --cpu never ran
     assert path.read_bytes() == original
     assert stat.S_IMODE(path.stat().st_mode) == 0o640
-    assert not revert_patch(checkout).changed
+    assert not any(r.changed for r in revert_patch(checkout))
     assert path.read_bytes() == original
 
 
@@ -152,14 +170,22 @@ def test_multiline_argument_call_gets_the_block_after_its_last_line(tmp_path: Pa
     compile(path.read_text(), str(path), "exec")
 
 
-def test_patched_file_parses_registry_choices(checkout: Path, plugin_stubs: dict) -> None:
+def test_patched_file_parses_the_entry_points_methods(checkout: Path) -> None:
+    """The choices are what the pcdet entry point runs, written in: parsing imports nothing of
+    st3d_plugin, so train.py without --pretrain never loads the plugin."""
     apply_patch(checkout)
     module = load_module(checkout / "tools" / "train.py")
-    args, _ = module.parse_config(["--pretrain", "third_party", "--pretrain_cfg", "ld.yaml"])
-    assert (args.pretrain, args.pretrain_cfg) == ("third_party", "ld.yaml")
+    before = {name for name in sys.modules if name.startswith("st3d_plugin.")}
+    args, _ = module.parse_config(["--pretrain", "lidar_distill", "--pretrain_cfg", "ld.yaml"])
+    assert (args.pretrain, args.pretrain_cfg) == ("lidar_distill", "ld.yaml")
     assert module.parse_config([])[0].pretrain is None
-    with pytest.raises(SystemExit):
-        module.parse_config(["--pretrain", "not_registered"])
+    assert module.main([]) == "trained"
+    assert {name for name in sys.modules if name.startswith("st3d_plugin.")} == before
+    assert ENTRY_MODULE not in sys.modules or ENTRY_MODULE in before
+    for refused in ("source", "sn", "not_registered"):  # pcdet_entry runs lidar_distill only
+        with pytest.raises(SystemExit):
+            module.parse_config(["--pretrain", refused])
+    assert PCDET_METHODS == ("lidar_distill",)
 
 
 def test_patched_main_routes_to_the_entry_point(checkout: Path, plugin_stubs: dict) -> None:
@@ -256,10 +282,53 @@ def test_outdated_block_is_reported_and_replaced(checkout: Path) -> None:
     apply_patch(checkout)
     current = path.read_text()
     path.write_text(current.replace("st3d_plugin pretraining run before training", "older help"))
-    assert check_patch(checkout).after == OUTDATED
-    result = apply_patch(checkout)
+    assert check_patch(checkout)[0].after == OUTDATED
+    (result,) = apply_patch(checkout)
     assert (result.before, result.changed) == (OUTDATED, True)
     assert path.read_text() == current
+
+
+def test_cpu_block_goes_before_the_version_import_and_reverts_exactly(checkout: Path) -> None:
+    init = make_pcdet(checkout)
+    train = checkout / "tools" / "train.py"
+    originals = {path: path.read_bytes() for path in (init, train)}
+    results = apply_patch(checkout, cpu=True)
+    assert [(r.path.name, r.before, r.after) for r in results] == [
+        ("train.py", NOT_APPLIED, APPLIED), ("__init__.py", NOT_APPLIED, APPLIED),
+        ("version.py", NOT_APPLIED, APPLIED)]
+    lines = init.read_text().splitlines()
+    block = render_block(CPU_INSERTIONS[0], indent="").splitlines()
+    at = lines.index(block[0])
+    assert lines[at:at + len(block)] == block
+    assert lines[at + len(block)] == "from .version import __version__"
+    compile(init.read_text(), str(init), "exec")
+    version = checkout / "pcdet" / "version.py"
+    assert version.read_text().startswith(VERSION_MARKER) and "__version__ = " in \
+        version.read_text()
+    assert [r.after for r in check_patch(checkout)] == [APPLIED, APPLIED, APPLIED]
+    assert not any(r.changed for r in apply_patch(checkout, cpu=True))
+    revert_patch(checkout)
+    assert {path: path.read_bytes() for path in originals} == originals
+    assert not version.exists()
+
+
+def test_a_checkouts_own_version_file_is_kept(checkout: Path) -> None:
+    make_pcdet(checkout)
+    version = checkout / "pcdet" / "version.py"
+    version.write_text('__version__ = "0.4.0+abc1234"\n')  # what pcdet's setup.py writes
+    assert apply_patch(checkout, cpu=True)[-1].before == OWN_FILE
+    assert revert_patch(checkout)[-1].after == OWN_FILE
+    assert version.read_text() == '__version__ = "0.4.0+abc1234"\n'
+
+
+def test_cpu_anchor_missing_writes_no_file(checkout: Path) -> None:
+    init = make_pcdet(checkout, SYNTHETIC_PCDET_INIT.replace("from .version import", "from .v import"))
+    train = checkout / "tools" / "train.py"
+    before = (init.read_bytes(), train.read_bytes())
+    with pytest.raises(InputError, match="from .version import __version__.*not found"):
+        apply_patch(checkout, cpu=True)
+    assert (init.read_bytes(), train.read_bytes()) == before
+    assert not (checkout / "pcdet" / "version.py").exists()
 
 
 def test_not_a_checkout(tmp_path: Path) -> None:
@@ -271,18 +340,28 @@ def test_not_a_checkout(tmp_path: Path) -> None:
 
 def test_cli_round_trip(checkout: Path, capsys: pytest.CaptureFixture) -> None:
     path = checkout / "tools" / "train.py"
+    init = make_pcdet(checkout)
     original = path.read_bytes()
+    version = checkout / "pcdet" / "version.py"
     assert cli_main(["patch", str(checkout), "--check"]) == 1
-    assert capsys.readouterr().out.strip() == f"{path}: {NOT_APPLIED}"
+    assert capsys.readouterr().out.splitlines()[0] == f"{path}: {NOT_APPLIED}"
     assert cli_main(["patch", str(checkout)]) == 0
     assert capsys.readouterr().out.strip() == f"{path}: applied"
     assert cli_main(["patch", str(checkout)]) == 0
     assert "already applied, nothing written" in capsys.readouterr().out
-    assert cli_main(["patch", str(checkout), "--check"]) == 0
-    assert capsys.readouterr().out.strip() == f"{path}: {APPLIED}"
+    assert cli_main(["patch", str(checkout), "--check"]) == 0  # train.py is all it needs
+    assert cli_main(["patch", str(checkout), "--check", "--cpu"]) == 1  # not the CPU files
+    capsys.readouterr()
+    assert cli_main(["patch", str(checkout), "--cpu"]) == 0
+    assert capsys.readouterr().out.splitlines() == [
+        f"{path}: already applied, nothing written", f"{init}: applied", f"{version}: applied"]
+    assert cli_main(["patch", str(checkout), "--check", "--cpu"]) == 0
+    assert capsys.readouterr().out.splitlines() == [
+        f"{path}: {APPLIED}", f"{init}: {APPLIED}", f"{version}: {APPLIED}"]
     assert cli_main(["patch", str(checkout), "--revert"]) == 0
-    assert capsys.readouterr().out.strip() == f"{path}: reverted"
-    assert path.read_bytes() == original
+    assert capsys.readouterr().out.splitlines() == [
+        f"{path}: reverted", f"{init}: reverted", f"{version}: reverted"]
+    assert path.read_bytes() == original and init.read_text() == SYNTHETIC_PCDET_INIT
     assert cli_main(["patch", str(checkout), "--revert"]) == 0
     assert "nothing to revert" in capsys.readouterr().out
 
@@ -299,4 +378,7 @@ def test_readme_quotes_the_inserted_blocks() -> None:
     assert st3d_patch.TARGET_COMMIT in readme
     for insertion in INSERTIONS:
         assert render_block(insertion) in readme
+        assert insertion.anchor.name in readme
+    for insertion in CPU_INSERTIONS:
+        assert render_block(insertion, indent="") in readme
         assert insertion.anchor.name in readme

@@ -297,7 +297,7 @@ def test_the_config_is_found_from_cfg_file():
         None)
     assert path.name == "pvrcnn_ld_st3d.yaml"
     with pytest.raises(InputError, match="4 configs .*give --pretrain_cfg"):
-        pcdet_entry.find_pretrain_config("lidar_distill", "cfgs/kitti_models/pointpillar.yaml",
+        pcdet_entry.find_pretrain_config("lidar_distill", "cfgs/kitti-ld_models/pointpillar_car.yaml",
                                          None)
     kitti = str(pcdet_entry.PCDET_CONFIGS / "kitti" / "pointpillar_ld_16s.yaml")
     with pytest.raises(InputError, match="should be the --cfg_file"):

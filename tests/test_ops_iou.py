@@ -8,8 +8,8 @@ import pytest
 import torch
 
 from st3d_plugin.ops.box_np import points_in_boxes_np
-from st3d_plugin.ops.iou import (boxes_bev_iou, boxes_iou3d, paired_boxes_bev_iou,
-                                 paired_boxes_iou3d)
+from st3d_plugin.ops.iou import (bev_iou_upper_bound, boxes_bev_iou, boxes_iou3d,
+                                 paired_boxes_bev_iou, paired_boxes_iou3d)
 
 
 def box(x=0.0, y=0.0, z=0.0, dx=2.0, dy=2.0, dz=2.0, heading=0.0):
@@ -114,3 +114,20 @@ def test_identical_boxes_far_from_origin(dtype, tol):
                                           rng.uniform(-7, 7, 500)]), dtype=dtype)
     torch.testing.assert_close(paired_boxes_iou3d(boxes, boxes),
                                torch.ones(500, dtype=dtype), atol=tol, rtol=0)
+
+
+def test_axis_aligned_bound_is_never_below_the_iou_and_tight_without_rotation():
+    generator = torch.Generator().manual_seed(3)
+    a = torch.rand(400, 7, generator=generator, dtype=torch.float64)
+    b = torch.rand(300, 7, generator=generator, dtype=torch.float64)
+    for boxes_ in (a, b):
+        boxes_[:, :2] *= 10
+        boxes_[:, 3:6] = boxes_[:, 3:6] * 4 + 0.2
+        boxes_[:, 6] = boxes_[:, 6] * 12 - 6
+    bound = bev_iou_upper_bound(a[:, None, :], b[None, :, :])
+    exact = boxes_bev_iou(a, b)
+    assert (bound >= exact - 1e-12).all() and (exact > 0).sum() > 100
+    a[:, 6] = 0
+    b[:, 6] = math.pi  # a half turn leaves a rectangle's footprint as it is
+    assert torch.allclose(bev_iou_upper_bound(a[:, None, :], b[None, :, :]), boxes_bev_iou(a, b),
+                          atol=1e-9)

@@ -67,7 +67,29 @@ def test_matches_full_matrix_greedy_nms_on_clustered_rotated_boxes():
                         torch.full((count, 1), 1.5),
                         torch.rand(count, 1, generator=generator) * 6.3], dim=1).double()
     scores = torch.rand(count, generator=generator)
-    for threshold in (0.1, 0.3, 0.7):
+    for threshold in (0.01, 0.1, 0.3, 0.7, 0.8):  # 0.01: ST3D's KITTI post-processing
         expected = _reference_nms(boxes_, scores, threshold)
         assert rotated_nms(boxes_, scores, threshold).tolist() == expected
         assert rotated_nms(boxes_, scores, threshold, post_max_size=5).tolist() == expected[:5]
+
+
+def test_dense_low_threshold_nms_computes_few_exact_pairs(monkeypatch):
+    """A weak detector's output: thousands of near but mostly disjoint boxes. The axis-aligned
+    bound leaves the exact IoU for the pairs that can exceed the threshold."""
+    import st3d_plugin.ops.nms as nms
+
+    generator = torch.Generator().manual_seed(1)
+    grid = torch.stack(torch.meshgrid(torch.arange(30.0), torch.arange(30.0), indexing="ij"),
+                       -1).reshape(-1, 2) * 1.3  # an anchor-like lattice, 1.3 m apart
+    count = len(grid)
+    boxes_ = torch.cat([grid, torch.zeros(count, 1), torch.full((count, 1), 3.9),
+                        torch.full((count, 1), 1.6), torch.full((count, 1), 1.5),
+                        (torch.rand(count, 1, generator=generator) < 0.5) * 1.5707963],
+                       dim=1).double()
+    scores = torch.rand(count, generator=generator)
+    pairs = []
+    exact = nms.paired_boxes_bev_iou
+    monkeypatch.setattr(nms, "paired_boxes_bev_iou", lambda a, b: pairs.append(len(a)) or exact(a, b))
+    kept = rotated_nms(boxes_, scores, 0.01, post_max_size=500)
+    assert kept.tolist() == _reference_nms(boxes_, scores, 0.01)[:500]
+    assert sum(pairs) < 3000  # the circle test alone left 8385 pairs to compute exactly

@@ -26,6 +26,6 @@ def test_the_drop_in_example_runs_on_the_tiny_preset(tmp_path, monkeypatch, tiny
         "LIDAR_DISTILL.DISTILL.NMS_PRE_MAXSIZE", "256", "LIDAR_DISTILL.DISTILL.ROI_PER_IMAGE", "16"])
     assert set(results) == {"Car"}
     student = load_checkpoint(tmp_path / "out" / "student" / "ckpt" / "checkpoint_epoch_1.pth")
-    assert list(student["hooks"]) == ["0:MimicHook"]  # the student was distilled
+    assert list(student["hooks"]) == ["0:MimicHook", "1:PreciseBNHook"]  # distilled, BN re-estimated
     assert (tmp_path / "out" / "adapted" / "ckpt" / "checkpoint_epoch_1.pth").is_file()
     assert (tmp_path / "out" / "eval" / "result.json").is_file()

@@ -19,6 +19,7 @@ COMMAND_GROUPS = (
     "test",
     "eval",
     "patch",
+    "smoke",
     "run",
 )
 

@@ -1,5 +1,9 @@
 """Checkpoints: written atomically, read with ``torch.load(weights_only=True)`` only.
 
+Reading allows numpy scalars and dtypes besides tensors (:func:`numpy_scalar_globals`):
+OpenPCDet / ST3D checkpoints hold them in their optimiser state (adam_onecycle's learning rate
+and momenta are numpy float64), and nothing else numpy can build is allowed.
+
 A training checkpoint holds what an exact resume needs: model, optimiser, schedule, epoch and
 iteration, every hook's state and the random-number states (as tensors, so nothing is pickled).
 Keys follow OpenPCDet (``model_state``, ``optimizer_state``, ``epoch``, ``it``) so a model saved
@@ -23,6 +27,8 @@ from st3d_plugin.fileio import PathLike, atomic_write
 
 LOGGER = logging.getLogger(__name__)
 CKPT_PATTERN = re.compile(r"^checkpoint_epoch_(\d+)\.pth$")
+NUMPY_SCALAR_KINDS = (np.float64, np.float32, np.float16, np.int64, np.int32, np.int16, np.int8,
+                      np.uint64, np.uint32, np.uint16, np.uint8, np.bool_)
 
 
 def checkpoint_name(epoch: int) -> str:
@@ -35,17 +41,42 @@ def save_checkpoint(path: PathLike, state: Dict[str, Any]) -> None:
         torch.save(state, handle)
 
 
+def numpy_scalar_globals() -> List[Any]:
+    """The numpy objects a weights-only read may build: scalars (``numpy...multiarray.scalar``)
+    and the dtypes they name; for ``torch.serialization.safe_globals``."""
+    core = getattr(np, "_core", None) or np.core  # numpy 2 / numpy 1
+    dtypes = {type(np.dtype(kind)) for kind in NUMPY_SCALAR_KINDS}
+    return [core.multiarray.scalar, np.dtype, *sorted(dtypes, key=lambda t: t.__name__)]
+
+
+def _load_weights_only(path: Path, map_location: Any) -> Any:
+    serialization = torch.serialization
+    if not hasattr(serialization, "safe_globals"):  # torch < 2.5: tensors and builtins only
+        return torch.load(path, map_location=map_location, weights_only=True)
+    # only what is not allowed yet: leaving the context removes what it added, even globals a
+    # caller allowed for the whole process (as the pcdet CPU runtime does)
+    allowed = serialization.get_safe_globals()
+    missing = [name for name in numpy_scalar_globals() if name not in allowed]
+    with serialization.safe_globals(missing):
+        return torch.load(path, map_location=map_location, weights_only=True)
+
+
 def load_checkpoint(path: PathLike, map_location: Any = "cpu") -> Dict[str, Any]:
     """Read a checkpoint; a missing, foreign, corrupt or truncated file is an InputError."""
     path = Path(path)
     if not path.is_file():
         raise InputError(f"{path}: no such checkpoint file")
     try:
-        state = torch.load(path, map_location=map_location, weights_only=True)
+        state = _load_weights_only(path, map_location)
     except (RuntimeError, pickle.UnpicklingError, EOFError, ValueError, zipfile.BadZipFile,
             KeyError) as exc:
+        first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        if "numpy" in str(exc) and not hasattr(torch.serialization, "safe_globals"):
+            raise InputError(f"{path}: holds numpy values (an OpenPCDet / ST3D optimiser state), "
+                             f"which torch {torch.__version__} cannot read weights-only; "
+                             "torch >= 2.5 can") from exc
         raise InputError(f"{path}: not a readable PyTorch checkpoint (corrupt or truncated?): "
-                         f"{str(exc).splitlines()[0] if str(exc) else type(exc).__name__}") from exc
+                         f"{first}") from exc
     if not isinstance(state, dict):
         raise InputError(f"{path}: a checkpoint should hold a dict, got {type(state).__name__}")
     return state

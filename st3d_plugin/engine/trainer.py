@@ -4,7 +4,9 @@ Per iteration: schedule the lr, move the batch to the device, ``before_step`` ho
 ``model.losses(batch)`` (times ``model_loss_weight``) plus every hook's ``losses(batch)`` summed
 (names must not clash), one backward, gradient clipping, optimiser step, ``after_step`` hooks.
 After each epoch: a checkpoint ``checkpoint_epoch_N.pth`` (rank 0 only), keeping the newest
-``max_ckpt_save_num``. ``train`` first resumes from the newest readable checkpoint in
+``max_ckpt_save_num``. After the last epoch, before its checkpoint, BatchNorm statistics are
+re-estimated on training batches (:mod:`st3d_plugin.engine.precise_bn`; ``precise_bn_batches=0``
+turns it off), so a short run's final model is consistent in eval mode. ``train`` first resumes from the newest readable checkpoint in
 ``ckpt_dir``; since the checkpoint carries the optimiser, the schedule, hook states and every
 rank's random state, a killed and resumed run ends with the same weights as an uninterrupted one.
 """
@@ -24,6 +26,7 @@ from st3d_plugin.engine.checkpoint import (checkpoint_name, newest_checkpoint, p
 from st3d_plugin.engine.distributed import DistContext, all_gather_objects, barrier
 from st3d_plugin.engine.hooks import HookBase
 from st3d_plugin.engine.optimization import IterationSchedule
+from st3d_plugin.engine.precise_bn import DEFAULT_BATCHES, PreciseBNHook
 from st3d_plugin.errors import InputError
 
 LOGGER = logging.getLogger(__name__)
@@ -48,7 +51,8 @@ class Trainer:
                  hooks: Sequence[HookBase] = (),
                  grad_norm_clip: Optional[float] = None, max_ckpt_save_num: int = 30,
                  context: DistContext = DistContext(0, 1, torch.device("cpu")),
-                 progress: bool = True, model_loss_weight: float = 1.0) -> None:
+                 progress: bool = True, model_loss_weight: float = 1.0,
+                 precise_bn_batches: int = DEFAULT_BATCHES) -> None:
         self.model = model
         self.optimizer = optimizer
         self.scheduler = scheduler
@@ -57,6 +61,8 @@ class Trainer:
         self.ckpt_dir = Path(ckpt_dir) if ckpt_dir is not None else None
         self.tensorboard_dir = Path(tensorboard_dir) if tensorboard_dir is not None else None
         self.hooks: List[HookBase] = list(hooks)
+        if precise_bn_batches > 0:  # last: after the other hooks' end-of-epoch work
+            self.hooks.append(PreciseBNHook(precise_bn_batches))
         self.grad_norm_clip = grad_norm_clip
         self.max_ckpt_save_num = max_ckpt_save_num
         self.context = context
@@ -65,6 +71,7 @@ class Trainer:
         self.epoch = 0  # index of the running epoch; after train(), the number of epochs done
         self.iteration = 0  # optimiser steps taken so far, over all epochs
         self.last_losses: Dict[str, float] = {}
+        self.epoch_means: Dict[str, float] = {}  # mean of each logged term over the last epoch
         self.resumed_from_epoch: Optional[int] = None
 
     # -- state -------------------------------------------------------------------------------
@@ -88,14 +95,15 @@ class Trainer:
         self.scheduler.load_state_dict(state["scheduler_state"])
         self.epoch = int(state["epoch"])
         self.iteration = int(state["it"])
-        hook_states = state["hooks"]
-        keys = [hook_key(i, h) for i, h in enumerate(self.hooks)]
-        if sorted(keys) != sorted(hook_states):
+        hook_states = {key: value for key, value in state["hooks"].items() if value}
+        hooks = {hook_key(i, h): h for i, h in enumerate(self.hooks)}
+        stateful = {key for key, hook in hooks.items() if hook.state_dict()}
+        if not set(hook_states) <= set(hooks) or not stateful <= set(hook_states):
             raise InputError(f"checkpoint in {self.ckpt_dir}: hooks {sorted(hook_states)} differ "
-                             f"from this run's {keys}; resume with the same hooks or a new "
-                             f"output folder")
-        for key, hook in zip(keys, self.hooks):
-            hook.load_state_dict(hook_states[key])
+                             f"from this run's {sorted(hooks)}; resume with the same hooks or a "
+                             f"new output folder")
+        for key, hook_state in hook_states.items():  # a stateless hook has nothing to restore
+            hooks[key].load_state_dict(hook_state)
         if state["sampler_rng"] and self._shuffle_generator() is not None:
             self._shuffle_generator().set_state(state["sampler_rng"][0])
         rngs = state["rng"]
@@ -175,10 +183,16 @@ class Trainer:
             bar.set_postfix(loss=f"{self.last_losses['loss']:.4f}",
                             lr=f"{self.scheduler.get_last_lr():.2e}")
         seconds = time.perf_counter() - start
-        means = ", ".join(f"{k}={v / max(steps, 1):.4f}" for k, v in sums.items())
+        self.epoch_means = {name: value / max(steps, 1) for name, value in sums.items()}
+        means = ", ".join(f"{k}={v:.4f}" for k, v in self.epoch_means.items())
         LOGGER.info("epoch %d/%d: %d iterations, %d frames in %.1f s (%.2f frames/s per "
                     "process), mean %s", self.epoch + 1, self.total_epochs, steps, frames,
                     seconds, frames / max(seconds, 1e-9), means)
+
+    def forward_batch(self, batch: Dict[str, Any]) -> Dict[str, Any]:
+        """The model's forward pass on one loader batch (moved to the device), as a step runs
+        it but without the hooks and the loss: what re-estimating statistics needs."""
+        return self.model(batch_to_device(batch, self.context.device))
 
     def step(self, network: torch.nn.Module, batch: Dict[str, Any]) -> None:
         """One iteration on one batch."""

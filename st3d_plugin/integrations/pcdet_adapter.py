@@ -23,14 +23,24 @@ depends on the number of points. That holds for world flip / rotation / scaling,
 scaling and rotation (one draw per box) and ground-truth sampling (it draws from its database and
 checks box collisions, never points). The one point-dependent step before the augmentor, pcdet's
 filter of boxes without points, is made identical by giving both scans the full scan's
-``num_points_in_gt``. Sampled database objects are pasted with their full-beam points into both
-scans (the KITTI configs turn gt_sampling off for that reason).
+``num_points_in_gt`` (taken out again before collation, where pcdet would stack it). After
+``prepare_data`` each scan then drops the boxes that none of its own points hit (fewer than the
+dataset's ``MIN_POINTS_OF_GT``), as the official code filters each scan by its own points: a
+student is never asked to find a car its thinned scan does not see. Sampled database objects are
+pasted with their full-beam points into both scans (the KITTI configs turn gt_sampling off for
+that reason).
+
+Two-stage pcdet detectors (SECOND-IoU, PV-RCNN) replace ``batch_box_preds`` in eval mode with
+their ROI head's refined boxes (TEST NMS, zero-padded); the adapter hands on the dense head's
+boxes instead, captured as the ROI head is entered, so the distillation's proposals (TRAIN-like
+NMS, 9000 -> 512 at 0.8) are drawn from the same candidates in both modes.
 """
 from __future__ import annotations
 
 import copy
+import json
 import logging
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence
 
@@ -50,11 +60,15 @@ from st3d_plugin.engine.optimization import build_optimizer, build_scheduler
 from st3d_plugin.engine.pipeline import load_weights
 from st3d_plugin.engine.trainer import Trainer
 from st3d_plugin.errors import InputError
+from st3d_plugin.fileio import atomic_write_text
 from st3d_plugin.ops.box_np import points_in_boxes_np
 
 LOGGER = logging.getLogger(__name__)
 # batch entries pcdet's load_data_to_gpu leaves on the host
 HOST_KEYS = ("frame_id", "metadata", "calib", "image_shape")
+PER_BOX_KEYS = ("gt_boxes", "gt_scores")  # what prepare_data returns one row per box of
+DENSE_KEYS = ("batch_box_preds", "batch_cls_preds", "cls_preds_normalized")
+SUMMARY_NAME = "summary.json"  # a finished stage's record, beside its ckpt/
 COLUMN_KINDS = ("ring", "row")  # ring: 0 = lowest laser (nuScenes); row: 0 = top (Waymo range image)
 
 
@@ -98,6 +112,12 @@ class PairedPcdetDataset(Dataset):
     ``teacher_stage`` None: the teacher sees the full scan (else that denser pseudo scan). The
     thinning is seeded by the frame (:func:`frame_seed`), so a frame's pseudo scan is the same in
     every epoch and worker; the augmentation is drawn anew each time, as pcdet's.
+
+    Beams are labelled and thinned on the whole scan: pcdet's KITTI dataset crops a scan to the
+    camera's view (``FOV_POINTS_ONLY``) before ``prepare_data``, and the camera sees only some of
+    the lasers (about 49 of 64 at close range), which leaves no sensor geometry to label by. So
+    the crop is held off while the frame is read and applied, with the dataset's own
+    ``get_fov_flag``, to both scans after thinning.
     """
 
     def __init__(self, dataset: Any, stage: Stage, beam_label_source: str = "default", *,
@@ -117,10 +137,31 @@ class PairedPcdetDataset(Dataset):
     def __getitem__(self, index: int) -> Dict[str, Any]:
         base = self.dataset
         base.prepare_data = self._prepare_pair  # shadows the class's method for this call only
+        crop = self._camera_crop()
+        if crop:
+            base.dataset_cfg.FOV_POINTS_ONLY = False  # the scan reaches _prepare_pair whole
         try:
             return base[index]
         finally:
             del base.prepare_data
+            if crop:
+                base.dataset_cfg.FOV_POINTS_ONLY = True
+
+    def _camera_crop(self) -> bool:
+        """The dataset crops scans to the camera image (pcdet's KittiDataset)."""
+        config = getattr(self.dataset, "dataset_cfg", None)
+        return bool(config is not None and config.get("FOV_POINTS_ONLY", False)
+                    and hasattr(self.dataset, "get_fov_flag"))
+
+    def _in_camera_view(self, points: np.ndarray, data_dict: Mapping[str, Any]) -> np.ndarray:
+        """The dataset's own FOV crop of ``points`` (undoing SHIFT_COOR, which it applies after)."""
+        xyz = points[:, :3]
+        shift = self.dataset.dataset_cfg.get("SHIFT_COOR", None)
+        if shift is not None:
+            xyz = xyz - np.asarray(shift, dtype=xyz.dtype)
+        calib = data_dict["calib"]
+        return points[self.dataset.get_fov_flag(calib.lidar_to_rect(xyz),
+                                                data_dict["image_shape"], calib)]
 
     def _thin(self, points: np.ndarray, labels: np.ndarray, stage: Stage, frame_id: str
               ) -> np.ndarray:
@@ -138,7 +179,13 @@ class PairedPcdetDataset(Dataset):
         student_in["points"] = self._thin(points, labels, self.stage, frame_id)
         if self.teacher_stage is not None:
             teacher_in["points"] = self._thin(points, labels, self.teacher_stage, frame_id)
-        if base.training and "gt_boxes" in data_dict and "num_points_in_gt" not in data_dict:
+        if self._camera_crop():
+            points = self._in_camera_view(points, data_dict)
+            for scan in (teacher_in, student_in):
+                scan["points"] = self._in_camera_view(scan["points"], data_dict)
+        injected = base.training and "gt_boxes" in data_dict and \
+            "num_points_in_gt" not in data_dict
+        if injected:
             counts = points_in_boxes_np(points[:, :3], data_dict["gt_boxes"][:, :7]).sum(axis=1)
             teacher_in["num_points_in_gt"] = student_in["num_points_in_gt"] = counts
         prepare = type(base).prepare_data
@@ -151,8 +198,28 @@ class PairedPcdetDataset(Dataset):
         student = prepare(base, data_dict=student_in)
         if "teacher" in student:
             return student
+        for scan in (teacher, student):
+            if injected:
+                scan.pop("num_points_in_gt", None)
+            if base.training:
+                self._keep_boxes_with_points(scan)
+        if base.training and len(student["gt_boxes"]) == 0:
+            # as pcdet does for a frame without boxes: another frame, paired the same way
+            return base[int(np.random.randint(len(base)))]
         student["teacher"] = teacher
         return student
+
+    def _keep_boxes_with_points(self, scan: Dict[str, Any]) -> None:
+        """Drop the boxes that fewer than MIN_POINTS_OF_GT of the scan's own points hit."""
+        boxes = scan.get("gt_boxes")
+        if boxes is None or len(boxes) == 0:
+            return
+        minimum = int(getattr(self.dataset, "dataset_cfg", {}).get("MIN_POINTS_OF_GT", 1))
+        counts = points_in_boxes_np(scan["points"][:, :3], boxes[:, :7]).sum(axis=1)
+        keep = counts >= minimum
+        for key in PER_BOX_KEYS:
+            if key in scan:
+                scan[key] = scan[key][keep]
 
     def collate_batch(self, samples: Sequence[Dict[str, Any]]) -> Dict[str, Any]:
         """pcdet's ``collate_batch`` of the student samples, plus the collated teachers."""
@@ -197,7 +264,9 @@ class PcdetDetectorAdapter(nn.Module):
 
     def load_state_dict(self, state_dict: Mapping[str, Any], strict: bool = True,
                         assign: bool = False) -> Any:
-        return self.detector.load_state_dict(state_dict, strict=strict, assign=assign)
+        # ``assign`` exists from torch 2.1 on: passed only when asked for
+        extra = {"assign": True} if assign else {}
+        return self.detector.load_state_dict(state_dict, strict=strict, **extra)
 
     def _device(self) -> torch.device:
         return next(self.detector.parameters()).device
@@ -205,12 +274,22 @@ class PcdetDetectorAdapter(nn.Module):
     def forward(self, batch: Dict[str, Any]) -> Dict[str, Any]:
         batch = to_model_device(batch, self._device())
         teacher = batch.pop("teacher", None)  # never the detector's input
-        out = self.detector(batch)  # pcdet's modules fill ``batch`` in place
+        dense: Dict[str, Any] = {}
+        roi_head = getattr(self.detector, "roi_head", None)
+        hook = None if roi_head is None else roi_head.register_forward_pre_hook(
+            lambda module, inputs: dense.update(
+                {key: inputs[0][key] for key in DENSE_KEYS if key in inputs[0]}))
+        try:
+            out = self.detector(batch)  # pcdet's modules fill ``batch`` in place
+        finally:
+            if hook is not None:
+                hook.remove()
         if self.detector.training:
             ret_dict, tb_dict, _ = out
             batch["pcdet_loss"], batch["pcdet_tb_dict"] = ret_dict["loss"], tb_dict
         else:
             batch["pred_dicts"] = out[0]
+        batch.update(dense)  # the dense head's boxes, not the ROI head's refinements
         if "batch_box_preds" not in batch:
             self._add_dense_predictions(batch)
         if teacher is not None:
@@ -284,46 +363,100 @@ def _seed_worker(worker_id: int) -> None:
     np.random.seed(torch.initial_seed() % 2 ** 32)
 
 
+def copy_detector(detector: nn.Module) -> nn.Module:
+    """A deep copy of a pcdet detector that shares its ``dataset`` (pcdet detectors keep the
+    whole source set as an attribute; copying it per teacher and student would triple it)."""
+    dataset = getattr(detector, "dataset", None)
+    memo = {} if dataset is None else {id(dataset): dataset}
+    return copy.deepcopy(detector, memo)
+
+
+@dataclass(frozen=True)
+class StageSummary:
+    """What one finished stage of :func:`run_pcdet_stages` did (its ``summary.json``)."""
+
+    index: int  # 0: the teacher trained on the full scan
+    stage: str  # the stage's mode (32, 16*, ...), "source" for stage 0
+    epochs: int
+    frames: int
+    teacher: Optional[str]  # the checkpoint that taught it
+    checkpoint: str
+    losses: Dict[str, float] = field(default_factory=dict)  # mean terms of its last epoch
+
+    def write(self, stage_dir: Path) -> None:
+        atomic_write_text(stage_dir / SUMMARY_NAME, json.dumps(asdict(self), indent=1) + "\n")
+
+    @classmethod
+    def read(cls, stage_dir: Path) -> Optional["StageSummary"]:
+        """The stage's record, or None for a stage finished before records were kept."""
+        path = stage_dir / SUMMARY_NAME
+        try:
+            return cls(**json.loads(path.read_text()))
+        except (OSError, ValueError, TypeError):
+            return None
+
+
 def _train(detector: nn.Module, dataset: Dataset, collate: Callable, epochs: int,
-           stage_dir: Path, hooks: Sequence[MimicHook], settings: PcdetStageSettings) -> None:
+           stage_dir: Path, hooks: Sequence[MimicHook], settings: PcdetStageSettings
+           ) -> Trainer:
     model = PcdetDetectorAdapter(detector)
     loader = _loader(dataset, collate, settings)
     optimizer = build_optimizer(model, settings.optim_cfg)
     scheduler = build_scheduler(optimizer, len(loader), epochs, settings.optim_cfg)
-    Trainer(model, optimizer, scheduler, loader, epochs, ckpt_dir=stage_dir / "ckpt",
-            tensorboard_dir=stage_dir / "tensorboard", hooks=hooks,
-            grad_norm_clip=settings.optim_cfg.get("GRAD_NORM_CLIP"), context=settings.context,
-            progress=settings.progress).train()
+    trainer = Trainer(model, optimizer, scheduler, loader, epochs, ckpt_dir=stage_dir / "ckpt",
+                      tensorboard_dir=stage_dir / "tensorboard", hooks=hooks,
+                      grad_norm_clip=settings.optim_cfg.get("GRAD_NORM_CLIP"),
+                      context=settings.context, progress=settings.progress)
+    trainer.train()
+    return trainer
+
+
+def _finished(stage_dir: Path, summary: StageSummary, trainer: Trainer,
+              settings: PcdetStageSettings) -> StageSummary:
+    """The stage's summary with its last epoch's mean losses, written by the main process."""
+    done = StageSummary(**{**asdict(summary), "losses": dict(trainer.epoch_means)})
+    if settings.context.is_main:
+        done.write(stage_dir)
+    return done
 
 
 def run_pcdet_stages(detector: nn.Module, dataset: Any, stages: Sequence[Stage],
                      epochs: Sequence[int], run_dir: Path, settings: PcdetStageSettings, *,
-                     teacher_ckpt: Optional[Path] = None) -> Path:
-    """Algorithm 1 on a pcdet detector and dataset; returns the last student's checkpoint.
+                     teacher_ckpt: Optional[Path] = None,
+                     log: Callable[[str], None] = LOGGER.info) -> List[StageSummary]:
+    """Algorithm 1 on a pcdet detector and dataset; returns one summary per stage run or found
+    finished (the last one's ``checkpoint`` is the final student).
 
     ``detector`` is the model ST3D built (copied, never trained in place); ``epochs`` lists the
     teacher's epochs, then each stage's. With ``teacher_ckpt`` (a pcdet checkpoint of the full
     scan) stage 0 is skipped. A rerun resumes: finished stages are kept, an interrupted one
-    continues from its newest checkpoint (the Trainer's resume).
+    continues from its newest checkpoint (the Trainer's resume). ``log`` gets one line per
+    finished stage with its mean losses (ST3D's logger, so its log file records ``loss_mimic``).
     """
     if len(epochs) != len(stages) + 1:
         raise InputError(f"epochs={list(epochs)} should list {len(stages) + 1} counts: the "
                          "teacher's, then one per stage")
     device = settings.context.device
+    summaries: List[StageSummary] = []
     if teacher_ckpt is None:
         stage_dir = run_dir / stage_dir_name(0, None)
         teacher_ckpt = picked_checkpoint(stage_dir, epochs[0], None)
+        summary = StageSummary(0, "source", epochs[0], len(dataset), None, str(teacher_ckpt))
         if not teacher_ckpt.is_file():
-            _train(copy.deepcopy(detector).to(device), dataset, dataset.collate_batch,
-                   epochs[0], stage_dir, (), settings)
+            trainer = _train(copy_detector(detector).to(device), dataset, dataset.collate_batch,
+                             epochs[0], stage_dir, (), settings)
+            summary = _finished(stage_dir, summary, trainer, settings)
+        summaries.append(StageSummary.read(stage_dir) or summary)
     previous: Optional[Stage] = None
     for index, stage in enumerate(stages, start=1):
         stage_dir = run_dir / stage_dir_name(index, stage)
         ckpt = picked_checkpoint(stage_dir, epochs[index], None)
+        summary = StageSummary(index, stage.name, epochs[index], len(dataset), str(teacher_ckpt),
+                               str(ckpt))
         if not ckpt.is_file():
-            teacher = PcdetDetectorAdapter(copy.deepcopy(detector).to(device))
+            teacher = PcdetDetectorAdapter(copy_detector(detector).to(device))
             load_weights(teacher, teacher_ckpt)
-            student = copy.deepcopy(detector).to(device)
+            student = copy_detector(detector).to(device)
             if settings.init_student_from_teacher:
                 load_weights(student, teacher_ckpt)
             paired = PairedPcdetDataset(dataset, stage, settings.beam_label_source,
@@ -331,9 +464,15 @@ def run_pcdet_stages(detector: nn.Module, dataset: Any, stages: Sequence[Stage],
             hook = MimicHook(teacher, settings.distill_cfg,
                              point_cloud_range=[float(v) for v in dataset.point_cloud_range],
                              voxel_size=[float(v) for v in dataset.voxel_size])
-            LOGGER.info("stage %d (%s): %d frames, %d epochs, teacher %s", index, stage.name,
-                        len(paired), epochs[index], teacher_ckpt)
-            _train(student, paired, paired.collate_batch, epochs[index], stage_dir, (hook,),
-                   settings)
+            log(f"st3d_plugin lidar_distill stage {index} ({stage.name}): {len(paired)} frames, "
+                f"{epochs[index]} epochs, teacher {teacher_ckpt}")
+            trainer = _train(student, paired, paired.collate_batch, epochs[index], stage_dir,
+                             (hook,), settings)
+            summary = _finished(stage_dir, summary, trainer, settings)
+        summary = StageSummary.read(stage_dir) or summary
+        losses = ", ".join(f"{name}={value:.4f}" for name, value in summary.losses.items())
+        log(f"st3d_plugin lidar_distill stage {index} ({stage.name}) done: {ckpt}; last epoch's "
+            f"mean {losses or 'losses not recorded'}")
+        summaries.append(summary)
         teacher_ckpt, previous = ckpt, stage
-    return teacher_ckpt
+    return summaries

@@ -24,6 +24,7 @@ from st3d_plugin.engine.distributed import DistContext, barrier
 from st3d_plugin.errors import InputError
 from st3d_plugin.integrations.pcdet_adapter import (BeamLabelSource, PcdetStageSettings,
                                                     export_pcdet_checkpoint, run_pcdet_stages)
+from st3d_plugin.integrations.st3d_patch import PCDET_METHODS
 
 METHOD = "lidar_distill"
 PCDET_CONFIGS = CONFIG_ROOT / "pcdet"
@@ -148,8 +149,9 @@ def run_lidar_distill(*, args: Any, cfg: Any, model: torch.nn.Module, source_set
                 path, source_beams, " -> ".join(st.name for st in stages), epochs,
                 teacher or "trained first (stage 0)")
     run_dir = Path(output_dir) / METHOD
-    last = run_pcdet_stages(model, dataset, stages, epochs, run_dir, settings,
-                            teacher_ckpt=teacher)
+    summaries = run_pcdet_stages(model, dataset, stages, epochs, run_dir, settings,
+                                 teacher_ckpt=teacher, log=logger.info)
+    last = Path(summaries[-1].checkpoint)
     final = run_dir / FINAL_NAME
     if context.is_main:
         export_pcdet_checkpoint(last, final)
@@ -163,9 +165,10 @@ def pretrain(*, args: Any, cfg: Any, model: torch.nn.Module, source_set: Any, lo
     """Run ``args.pretrain`` on ST3D's model and source set; return the checkpoint ST3D should
     start from, or None when pretraining was the whole job (``cfg`` has no SELF_TRAIN)."""
     require_pcdet()
-    if args.pretrain != METHOD:
-        raise InputError(f"--pretrain {args.pretrain}: the pcdet adapter runs {METHOD!r} only; "
-                         f"train {args.pretrain!r} with 'st3d-ld train --pretrain "
+    if args.pretrain not in PCDET_METHODS:
+        raise InputError(f"--pretrain {args.pretrain}: the pcdet adapter runs "
+                         f"{', '.join(map(repr, PCDET_METHODS))} only; train {args.pretrain!r} "
+                         f"with 'st3d-ld train --pretrain "
                          f"{args.pretrain}' or ST3D's own train.py")
     return run_lidar_distill(args=args, cfg=cfg, model=model, source_set=source_set,
                              logger=logger, output_dir=output_dir)

@@ -23,11 +23,13 @@ def boxes_to_corners_bev(boxes: torch.Tensor) -> torch.Tensor:
     return torch.stack([x + boxes[..., 0:1], y + boxes[..., 1:2]], dim=-1)
 
 
-def points_in_boxes(points: torch.Tensor, boxes: torch.Tensor) -> torch.Tensor:
+def points_in_boxes(points: torch.Tensor, boxes: torch.Tensor, margin: float = 0.0
+                    ) -> torch.Tensor:
     """(M, N) bool: point n lies in box m. Like OpenPCDet's points_in_boxes_cpu: strict inside in
-    x-y, inclusive in z. ``points`` may carry extra columns after x, y, z."""
+    x-y (widened by ``margin`` metres, as pcdet's kernels do), inclusive in z. ``points`` may
+    carry extra columns after x, y, z."""
     offset = points[None, :, :3] - boxes[:, None, :3]  # (M, N, 3)
     local_x, local_y = rotate_xy(offset[..., 0], offset[..., 1], -boxes[:, 6:7])
     half = boxes[:, None, 3:6] / 2
-    return ((local_x.abs() < half[..., 0]) & (local_y.abs() < half[..., 1])
+    return ((local_x.abs() < half[..., 0] + margin) & (local_y.abs() < half[..., 1] + margin)
             & (offset[..., 2].abs() <= half[..., 2]))

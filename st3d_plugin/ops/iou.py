@@ -9,6 +9,8 @@ bounded for all-pairs matrices of a few thousand boxes.
 """
 from __future__ import annotations
 
+from typing import Tuple
+
 import torch
 
 from st3d_plugin.ops.boxes import boxes_to_corners_bev, rotate_xy
@@ -74,6 +76,26 @@ def bev_circles_overlap(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """Cheap pre-filter on broadcastable boxes: do their circumscribed BEV circles meet?"""
     distance = (a[..., 0:2] - b[..., 0:2]).norm(dim=-1)
     return distance < (torch.hypot(a[..., 3], a[..., 4]) + torch.hypot(b[..., 3], b[..., 4])) / 2
+
+
+def bev_iou_upper_bound(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Cheap bound on broadcastable boxes: their rotated BEV IoU is at most this. Each rectangle
+    lies in its axis-aligned bounding box, so their intersection is at most that of the boxes
+    (and of either area), and IoU = I / (A + B - I) grows with I."""
+    def half_extents(boxes: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+        cos, sin = torch.cos(boxes[..., 6]).abs(), torch.sin(boxes[..., 6]).abs()
+        dx, dy = boxes[..., 3] / 2, boxes[..., 4] / 2
+        return dx * cos + dy * sin, dx * sin + dy * cos
+
+    hxa, hya = half_extents(a)
+    hxb, hyb = half_extents(b)
+    wx = (torch.minimum(a[..., 0] + hxa, b[..., 0] + hxb)
+          - torch.maximum(a[..., 0] - hxa, b[..., 0] - hxb)).clamp(min=0)
+    wy = (torch.minimum(a[..., 1] + hya, b[..., 1] + hyb)
+          - torch.maximum(a[..., 1] - hya, b[..., 1] - hyb)).clamp(min=0)
+    area_a, area_b = a[..., 3] * a[..., 4], b[..., 3] * b[..., 4]
+    inter = torch.minimum(wx * wy, torch.minimum(area_a, area_b))
+    return _ratio(inter, area_a, area_b)
 
 
 def paired_bev_intersection(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:

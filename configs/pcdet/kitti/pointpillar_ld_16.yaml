@@ -1,7 +1,7 @@
 # PointPillars, KITTI 64 -> 16 (moderate Car AP on KITTI val thinned to 16).
 _BASE_CONFIG_: base.yaml
-ST3D_BASE: cfgs/kitti_models/pointpillar.yaml
-PRETRAIN_ST3D_CFG: cfgs/kitti_models/pointpillar.yaml
+ST3D_BASE: cfgs/kitti-ld_models/pointpillar_car.yaml
+PRETRAIN_ST3D_CFG: cfgs/kitti-ld_models/pointpillar_car.yaml
 LIDAR_DISTILL:
     STAGES: ['32', '16']
 PAPER_RESULT: {AP_BEV: 74.32, AP_3D: 59.87}

@@ -1,7 +1,7 @@
 # PV-RCNN, KITTI 64 -> 16* (moderate Car AP on KITTI val thinned to 16*).
 _BASE_CONFIG_: base.yaml
-ST3D_BASE: cfgs/kitti_models/pv_rcnn.yaml
-PRETRAIN_ST3D_CFG: cfgs/kitti_models/pv_rcnn.yaml
+ST3D_BASE: cfgs/kitti-ld_models/pvrcnn_car.yaml
+PRETRAIN_ST3D_CFG: cfgs/kitti-ld_models/pvrcnn_car.yaml
 LIDAR_DISTILL:
     STAGES: ['32', '16*']
 PAPER_RESULT: null  # the official repo publishes KITTI results for PointPillars only
