@@ -17,9 +17,9 @@ In a temporary copy of the checkout (the given one is never written to):
    split.
 
 The configs of the run (``tools/cfgs/st3d-ld-smoke/``) are the written Car-only configs with a
-smaller point-cloud range, a batch of 2, low score bands and at most 20 boxes a frame (a model
-trained for seconds scores low: ST3D redraws frames without pseudo labels, forever if there are
-none) and the curriculum step early. :func:`run_smoke` returns one dict (``--json``): ``source``, ``lidar_distill.stages``
+smaller point-cloud range (and proposal NMS sizes in proportion), a batch of 2, low score bands
+and at most 20 boxes a frame (a model trained for seconds scores low: ST3D redraws frames
+without pseudo labels, forever if there are none) and the curriculum step early. :func:`run_smoke` returns one dict (``--json``): ``source``, ``lidar_distill.stages``
 (one entry per stage with its mean ``loss_mimic``), ``self_training.memory_ensemble_updates``,
 ``eval.AP_BEV`` / ``eval.AP_3D`` (Car, R40, moderate, IoU 0.7) and ``seconds``.
 """
@@ -89,6 +89,9 @@ class SmokeSettings:
     negative_band: float = 0.01  # SELF_TRAIN.NEG_THRESH: below it a box is dropped
     post_score_thresh: float = 0.01  # MODEL.POST_PROCESSING.SCORE_THRESH
     post_max_boxes: int = 20  # MODEL.POST_PROCESSING.NMS_CONFIG.NMS_POST_MAXSIZE
+    # boxes entering proposal NMS (ROI heads, distillation): 9000 of KITTI's ~70k anchors, about
+    # as many of the small range's ~8k
+    proposals: int = 1024
 
 
 class SmokeError(RuntimeError):
@@ -146,6 +149,8 @@ def write_smoke_configs(tools: Path, detector: SmokeDetector, settings: SmokeSet
     post = source["MODEL"]["POST_PROCESSING"]
     post["SCORE_THRESH"] = settings.post_score_thresh
     post["NMS_CONFIG"]["NMS_POST_MAXSIZE"] = settings.post_max_boxes
+    for nms in source["MODEL"].get("ROI_HEAD", {}).get("NMS_CONFIG", {}).values():
+        nms["NMS_PRE_MAXSIZE"] = min(nms["NMS_PRE_MAXSIZE"], settings.proposals)
     source["OPTIMIZATION"]["BATCH_SIZE_PER_GPU"] = settings.batch_size
     _render(tools / names["source"], source, "Car-only source model on a small range")
 
@@ -167,7 +172,8 @@ def write_smoke_configs(tools: Path, detector: SmokeDetector, settings: SmokeSet
         "ST3D_BASE": names["st3d"],
         "PRETRAIN_ST3D_CFG": names["source"],
         "LIDAR_DISTILL": {"STAGE_EPOCHS": [settings.source_epochs, settings.stage_epochs,
-                                           settings.stage_epochs]},
+                                           settings.stage_epochs],
+                          "DISTILL": {"NMS_PRE_MAXSIZE": settings.proposals}},
     }
     names["pretrain"] = str((tools / SMOKE_DIR / f"{detector.name}_ld_st3d_{MODE_SUFFIX}.yaml")
                             .resolve())
