@@ -157,10 +157,12 @@ class FakePcdetDetector(nn.Module):
         if not self.training:
             return self.net.post_process(batch_dict), {}
         terms = self.net.losses(batch_dict)
+        anchors = torch.arange(self.net.dense_head.anchors.shape[0])
         self.dense_head.forward_ret_dict = {
             "cls_preds": batch_dict["cls_preds"], "box_preds": batch_dict["box_preds"],
             "dir_cls_preds": batch_dict["dir_cls_preds"],
-            "decoded": (batch_dict.pop("batch_cls_preds"), batch_dict.pop("batch_box_preds"))}
+            "decoded": (batch_dict.pop("batch_cls_preds"),
+                        self.net.dense_head.decode(batch_dict, anchors))}
         loss = torch.stack(list(terms.values())).sum()
         return {"loss": loss}, {k: float(v.detach()) for k, v in terms.items()}, {}
 

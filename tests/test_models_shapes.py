@@ -39,12 +39,19 @@ def test_forward_adds_openpcdet_keys_with_expected_shapes(batch, iou_branch):
     assert out["box_preds"].shape == (2, 40, 40, 14)
     assert out["dir_cls_preds"].shape == (2, 40, 40, 4)
     assert out["batch_cls_preds"].shape == (2, 3200, 1)
-    assert out["batch_box_preds"].shape == (2, 3200, 7)  # present in training too
+    # decoded only in eval mode (OpenPCDet's one-stage heads skip it in training too)
+    assert "batch_box_preds" not in out
+    assert model.dense_head.decode(out, torch.arange(3200)).shape == (2, 3200, 7)
     assert out["cls_preds_normalized"] is False
     assert ("batch_iou_preds" in out) == iou_branch
     if iou_branch:
         assert out["iou_preds"].shape == (2, 40, 40, 2)
         assert out["batch_iou_preds"].shape == (2, 3200)
+    model.eval()
+    with torch.no_grad():
+        decoded = model(dict(batch))["batch_box_preds"]
+    assert decoded.shape == (2, 3200, 7)
+    model.train()
     losses = model.losses(out)
     expected = {"loss_cls", "loss_box", "loss_dir"} | ({"loss_iou"} if iou_branch else set())
     assert set(losses) == expected

@@ -56,10 +56,18 @@ def _check_supported(model_cfg: Dict) -> None:
                          f"{sorted(unknown)}; known: {sorted(_DEFAULT_LOSS_WEIGHTS)}")
 
 
+def _conv1x1(pixels: torch.Tensor, conv: nn.Conv2d) -> torch.Tensor:
+    """A 1x1 conv as the matrix product it is, on (B, H, W, C) pixels, giving (B, H, W, out):
+    OpenPCDet's layout after its permute, without the copy; several times faster on a CPU for the
+    head's few output channels."""
+    return F.linear(pixels, conv.weight.flatten(1), conv.bias)
+
+
 @DENSE_HEAD.register
 class AnchorHeadSingle(nn.Module):
-    """Adds cls_preds, box_preds, dir_cls_preds, (iou_preds) as (B, H, W, A*C) maps and the decoded
-    batch_cls_preds (B, N, K) logits, batch_box_preds (B, N, 7), (batch_iou_preds (B, N) logits)."""
+    """Adds cls_preds, box_preds, dir_cls_preds, (iou_preds) as (B, H, W, A*C) maps,
+    batch_cls_preds (B, N, K) logits and (batch_iou_preds (B, N) logits); in eval mode also the
+    decoded batch_box_preds (B, N, 7) (``decode`` gives any anchors' boxes)."""
 
     def __init__(self, model_cfg: Dict, in_channels: int, num_class: int,
                  class_names: Sequence[str], grid_size: Sequence[int],
@@ -112,26 +120,35 @@ class AnchorHeadSingle(nn.Module):
                              f"on {self.feature_map_size[0]}x{self.feature_map_size[1]}: make "
                              "feature_map_stride match the backbone's output stride")
         num = self.anchors.shape[0]
-        cls_preds = self.conv_cls(features).permute(0, 2, 3, 1).contiguous()
-        box_preds = self.conv_box(features).permute(0, 2, 3, 1).contiguous()
+        pixels = features.permute(0, 2, 3, 1)  # (B, H, W, C); a view of channels-last maps
+        cls_preds = _conv1x1(pixels, self.conv_cls)
+        box_preds = _conv1x1(pixels, self.conv_box)
         batch["cls_preds"], batch["box_preds"] = cls_preds, box_preds
-        boxes = self.box_coder.decode(box_preds.view(b, num, -1), self.anchors.unsqueeze(0))
         if self.conv_dir_cls is not None:
-            dir_preds = self.conv_dir_cls(features).permute(0, 2, 3, 1).contiguous()
-            batch["dir_cls_preds"] = dir_preds
-            dir_bins = dir_preds.view(b, num, self.num_dir_bins).argmax(dim=-1)
-            period = 2 * math.pi / self.num_dir_bins
-            heading = limit_period(boxes[..., 6] - self.dir_offset, self.dir_limit_offset, period)
-            heading = heading + self.dir_offset + period * dir_bins.to(boxes.dtype)
-            boxes = torch.cat([boxes[..., :6], heading.unsqueeze(-1), boxes[..., 7:]], dim=-1)
+            batch["dir_cls_preds"] = _conv1x1(pixels, self.conv_dir_cls)
         if self.conv_iou is not None:
-            iou_preds = self.conv_iou(features).permute(0, 2, 3, 1).contiguous()
+            iou_preds = _conv1x1(pixels, self.conv_iou)
             batch["iou_preds"] = iou_preds
             batch["batch_iou_preds"] = iou_preds.view(b, num)
         batch["batch_cls_preds"] = cls_preds.view(b, num, self.num_class).float()
-        batch["batch_box_preds"] = boxes
         batch["cls_preds_normalized"] = False
+        if not self.training:  # training needs only the matched anchors' boxes (the IoU loss)
+            batch["batch_box_preds"] = self.decode(batch, torch.arange(num, device=features.device))
         return batch
+
+    def decode(self, batch: Dict, anchor_index: torch.Tensor) -> torch.Tensor:
+        """Boxes (B, len(anchor_index), 7) of the given anchors, the direction bin applied."""
+        b = batch["box_preds"].shape[0]
+        num = self.anchors.shape[0]
+        deltas = batch["box_preds"].view(b, num, -1)[:, anchor_index]
+        boxes = self.box_coder.decode(deltas, self.anchors[anchor_index].unsqueeze(0))
+        if self.conv_dir_cls is None:
+            return boxes
+        dir_logits = batch["dir_cls_preds"].view(b, num, self.num_dir_bins)[:, anchor_index]
+        period = 2 * math.pi / self.num_dir_bins
+        heading = limit_period(boxes[..., 6] - self.dir_offset, self.dir_limit_offset, period)
+        heading = heading + self.dir_offset + period * dir_logits.argmax(dim=-1).to(boxes.dtype)
+        return torch.cat([boxes[..., :6], heading.unsqueeze(-1), boxes[..., 7:]], dim=-1)
 
     def losses(self, batch: Dict) -> Dict[str, torch.Tensor]:
         """Named loss terms from the predictions and ``gt_boxes`` in ``batch``, normalised as
@@ -176,7 +193,10 @@ class AnchorHeadSingle(nn.Module):
         background = labels == 0
         target = torch.zeros_like(batch["batch_iou_preds"])
         if matched.any():
-            boxes = batch["batch_box_preds"].detach()[matched][:, :7]
+            anchors = torch.nonzero(matched.any(dim=0), as_tuple=True)[0]  # any frame's
+            with torch.no_grad():
+                decoded = self.decode(batch, anchors)  # (B, A', 7)
+            boxes = decoded[matched[:, anchors]]
             target[matched] = paired_boxes_iou3d(boxes, matched_gt[matched]).to(target.dtype)
         weights = (matched.float() / matched.sum(dim=1, keepdim=True).clamp(min=1)
                    + background.float() / background.sum(dim=1, keepdim=True).clamp(min=1))

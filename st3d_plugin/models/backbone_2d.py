@@ -1,4 +1,8 @@
-"""BaseBEVBackbone: strided conv blocks over the BEV map, resampled to one scale, concatenated."""
+"""BaseBEVBackbone: strided conv blocks over the BEV map, resampled to one scale, concatenated.
+
+The maps run in channels-last memory (what oneDNN's CPU convolutions are fastest on, and what the
+pillar scatter writes without a copy); the layout changes no value.
+"""
 from __future__ import annotations
 
 from fractions import Fraction
@@ -19,8 +23,12 @@ def _bn(channels: int) -> nn.BatchNorm2d:
 
 def _conv_block(in_channels: int, out_channels: int, stride: int, num_layers: int
                 ) -> nn.Sequential:
+    # OpenPCDet pads with a ZeroPad2d module before the strided conv; the conv's own padding is
+    # the same arithmetic without a padded copy of the map. The Identity keeps OpenPCDet's
+    # parameter names (blocks.i.1 is the strided conv), so checkpoints load either way.
     layers: List[nn.Module] = [
-        nn.ZeroPad2d(1), nn.Conv2d(in_channels, out_channels, 3, stride=stride, bias=False),
+        nn.Identity(), nn.Conv2d(in_channels, out_channels, 3, stride=stride, padding=1,
+                                 bias=False),
         _bn(out_channels), nn.ReLU()]
     for _ in range(num_layers):
         layers += [nn.Conv2d(out_channels, out_channels, 3, padding=1, bias=False),
@@ -84,9 +92,10 @@ class BaseBEVBackbone(nn.Module):
             stride, concat = stride / up_strides[-1], up_filters[-1]
         self.stride = int(stride) if stride.denominator == 1 else float(stride)
         self.out_channels = concat
+        self.to(memory_format=torch.channels_last)
 
     def forward(self, batch: Dict) -> Dict:
-        x = batch["spatial_features"]
+        x = batch["spatial_features"].contiguous(memory_format=torch.channels_last)
         outputs = []
         for i, block in enumerate(self.blocks):
             x = block(x)

@@ -68,7 +68,13 @@ class Detector(nn.Module):
         return self.dense_head.losses(batch)
 
     def post_process(self, batch: Dict) -> List[Dict[str, torch.Tensor]]:
-        """Per-frame detections of a forwarded batch (see st3d_plugin.models.post_process)."""
+        """Per-frame detections of a forwarded batch (see st3d_plugin.models.post_process); a
+        training-mode forward, which decodes no boxes, gets them decoded here."""
+        if "batch_box_preds" not in batch:
+            with torch.no_grad():
+                anchors = torch.arange(self.dense_head.anchors.shape[0],
+                                       device=self.dense_head.anchors.device)
+                batch["batch_box_preds"] = self.dense_head.decode(batch, anchors)
         return post_process(batch, self.model_cfg["POST_PROCESSING"])
 
 

@@ -33,6 +33,7 @@ class PointPillarScatter(nn.Module):
         canvas = features.new_zeros(batch_size * self.ny * self.nx, features.shape[1])
         canvas = canvas.index_put((cells,), features)
         canvas = canvas.view(batch_size, self.ny, self.nx, -1)
-        batch["spatial_features"] = canvas.permute(0, 3, 1, 2).contiguous()
+        # (B, C, ny, nx) in channels-last memory: the view the backbone's convolutions want
+        batch["spatial_features"] = canvas.permute(0, 3, 1, 2)
         batch["spatial_features_stride"] = 1
         return batch

@@ -1,4 +1,8 @@
-"""Anchor targets in the style of OpenPCDet's AxisAlignedTargetAssigner, on exact rotated BEV IoU.
+"""Anchor targets as OpenPCDet's AxisAlignedTargetAssigner: anchors and boxes are matched by the
+"nearest BEV" IoU (each box turned to its nearer axis, then axis-aligned rectangles compared), as
+OpenPCDet does: exact where both boxes lie at 0 or 90 degrees, as anchors do, and an
+approximation for turned boxes that costs a small fraction of the exact rotated IoU between
+every anchor and every box (which this module computed before, 70 of a step's 850 ms).
 
 Per frame and class: an anchor whose best IoU with a ground-truth box of its class is
 >= matched_threshold is positive, < unmatched_threshold is background, in between is ignored,
@@ -14,7 +18,7 @@ from typing import Dict
 import torch
 
 from st3d_plugin.ops.box_coder import ResidualCoder
-from st3d_plugin.ops.iou import boxes_bev_iou
+from st3d_plugin.ops.iou import nearest_bev_iou
 
 IGNORE = -1  # label of anchors that get no classification loss
 
@@ -48,7 +52,7 @@ class AnchorTargetAssigner:
             if not len(anchor_idx):
                 continue
             of_class = gt_classes.abs() == cls  # (B, M)
-            iou = boxes_bev_iou(self.anchors[anchor_idx], gt[..., :7].reshape(-1, 7))
+            iou = nearest_bev_iou(self.anchors[anchor_idx], gt[..., :7].reshape(-1, 7))
             iou = iou.view(-1, batch_size, num_boxes).permute(1, 0, 2)  # (B, Na, M)
             iou = iou * of_class[:, None, :]
             best_iou, best_box = iou.max(dim=2)
