@@ -42,7 +42,7 @@ DEFAULT_DATA = REPO / "data" / "sim" / "kitti_like" / "small" / "source"  # `st3
 def _setup(args: argparse.Namespace, workers: int):
     import torch
 
-    from st3d_plugin.config import load_config
+    from st3d_plugin.config import apply_overrides, load_config
     from st3d_plugin.data.loader import build_dataloader
     from st3d_plugin.engine.distributed import DistContext
     from st3d_plugin.engine.optimization import build_optimizer, build_scheduler
@@ -51,7 +51,7 @@ def _setup(args: argparse.Namespace, workers: int):
 
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    cfg = load_config(Path(args.config))
+    cfg = apply_overrides(load_config(Path(args.config)), args.set or [])
     cfg.DATA_CONFIG.DATA_PATH = str(args.data)
     dataset, loader, _ = build_dataloader(cfg.DATA_CONFIG, cfg.CLASS_NAMES, args.batch_size,
                                           training=True, workers=workers)
@@ -156,7 +156,7 @@ def _run_other(rev: str, args: argparse.Namespace, tree: Path) -> Dict[str, floa
                "--config", str(Path(args.config).resolve()), "--data", str(args.data),
                "--steps", str(args.steps), "--warmup", str(args.warmup), "--batch-size",
                str(args.batch_size), "--workers", str(args.workers), "--threads",
-               str(args.threads)]
+               str(args.threads)] + (["--set", *args.set] if args.set else [])
     env = {**os.environ, "PYTHONPATH": str(tree)}
     result = subprocess.run(command, env=env, cwd=tree, capture_output=True, text=True)
     if result.returncode != 0:
@@ -190,6 +190,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--config", default=str(DEFAULT_CONFIG))
+    parser.add_argument("--set", nargs="+", default=None, metavar="KEY VALUE",
+                        help="config overrides, as st3d-ld train's --set")
     parser.add_argument("--data", type=Path, default=DEFAULT_DATA,
                         help="a KITTI-layout root (default: the main job's simulated source)")
     parser.add_argument("--steps", type=int, default=20)

@@ -113,8 +113,8 @@ def test_bad_inputs_name_the_file_or_key(tmp_path):
     with pytest.raises(InputError, match="unknown key 'VOXEL_SIZE'"):
         KittiDataset(bad, CLASSES, True, root_path=root)
     bad = copy.deepcopy(cfg)
-    bad.DATA_AUGMENTOR.AUG_CONFIG_LIST.append({"NAME": "gt_sampling"})
-    with pytest.raises(InputError, match="NAME='gt_sampling'"):
+    bad.DATA_AUGMENTOR.AUG_CONFIG_LIST.append({"NAME": "gt_sampling"})  # pastes on the raw scan
+    with pytest.raises(InputError, match=r"AUG_CONFIG_LIST\[4\]: gt_sampling should come first"):
         KittiDataset(bad, CLASSES, True, root_path=root)
     with pytest.raises(InputError, match=str(root / "ImageSets" / "test.txt")):
         KittiDataset(cfg, CLASSES, True, root_path=root, split="test")
@@ -152,6 +152,23 @@ def test_predictions_to_annotations_round_trip(tmp_path, layout):
     np.testing.assert_allclose(back["score"], [0.9])
     np.testing.assert_allclose(back["location"], annos["location"], atol=0.01)
     assert paths[1].read_text() == ""
+
+
+def test_detections_hold_kitti_angles_whatever_the_heading(tmp_path, layout):
+    """A detector's heading may lie anywhere (a residual added to an anchor, a direction bin's
+    half turn): rotation_y and alpha are written in [-pi, pi), as KITTI's files hold them."""
+    dataset = KittiDataset(sim_cfg(), CLASSES, training=False, root_path=layout)
+    turns = CAR[None].repeat(4, axis=0)
+    turns[:, 6] = CAR[6] + np.array([0.0, 2 * np.pi, -4 * np.pi, 7.81 - CAR[6]])
+    annos = dataset.predictions_to_annotations(
+        {"pred_boxes": turns, "pred_scores": np.full(4, 0.9), "pred_labels": np.ones(4, int)},
+        "000002")
+    for key in ("rotation_y", "alpha"):
+        assert ((annos[key] >= -np.pi) & (annos[key] < np.pi)).all(), key
+    np.testing.assert_allclose(annos["rotation_y"][:3], annos["rotation_y"][0], atol=1e-9)
+    back = read_label(dataset.write_predictions([annos], tmp_path / "det")[0])
+    assert (np.abs(back["rotation_y"]) <= np.pi + 0.005).all()
+    assert (np.abs(back["alpha"]) <= np.pi + 0.005).all()
 
 
 def test_evaluation_of_perfect_predictions(layout):

@@ -76,3 +76,75 @@ def test_each_frame_matches_its_own_boxes():
     gt = torch.tensor([[box(40.0, 0.0, 1)], [box(10.0, 0.0, 1)]])
     labels = assigner().assign(gt)["box_cls_labels"].tolist()
     assert labels == [[0, 0, 0, 1], [1, -1, 1, 0]]
+
+
+def _dense_reference(assigner_: AnchorTargetAssigner, gt_boxes: torch.Tensor) -> dict:
+    """The assignment over the full (frame, anchor, box) IoU tensor, the textbook way."""
+    from st3d_plugin.models.target_assigner import IGNORE, aligned_extents
+
+    batch, boxes_per_frame = gt_boxes.shape[:2]
+    classes = gt_boxes[..., 7].round().long()
+    a_low, a_high = aligned_extents(assigner_.anchors)
+    b_low, b_high = aligned_extents(gt_boxes[..., :7].reshape(-1, 7))
+    extent = (torch.minimum(a_high[:, None], b_high[None]) -
+              torch.maximum(a_low[:, None], b_low[None])).clamp(min=0)
+    inter = extent.prod(-1)
+    union = (a_high - a_low).prod(-1)[:, None] + (b_high - b_low).prod(-1)[None] - inter
+    iou_all = torch.where(union > 0, inter / union.clamp(min=1e-12), torch.zeros_like(inter))
+    iou_all = iou_all.view(-1, batch, boxes_per_frame).permute(1, 0, 2)  # (B, N, M)
+    labels = torch.zeros(batch, len(assigner_.anchors), dtype=torch.long)
+    index = torch.full_like(labels, -1)
+    for cls in torch.unique(classes.abs()[classes != 0]).tolist():
+        anchor_idx = torch.nonzero(assigner_.anchor_classes == cls, as_tuple=True)[0]
+        iou = iou_all[:, anchor_idx] * (classes.abs() == cls)[:, None, :]
+        best_iou, best_box = iou.max(dim=2)
+        cls_labels = torch.full_like(best_box, IGNORE)
+        cls_labels[best_iou < assigner_.unmatched_threshold[anchor_idx]] = 0
+        cls_labels[best_iou >= assigner_.matched_threshold[anchor_idx]] = cls
+        in_band = best_iou >= assigner_.unmatched_threshold[anchor_idx]
+        box_best = iou.max(dim=1, keepdim=True).values
+        f, a, m = torch.nonzero((iou == box_best) & (box_best > 0), as_tuple=True)
+        best_box[f, a] = m
+        cls_labels[f, a] = cls
+        in_band[f, a] = True
+        ignore = torch.gather(classes, 1, best_box) < 0
+        cls_labels[ignore & ((best_iou > 0) | in_band)] = IGNORE
+        labels[:, anchor_idx] = cls_labels
+        index[:, anchor_idx] = torch.where(in_band & ~ignore, best_box, torch.full_like(best_box, -1))
+    return {"box_cls_labels": labels, "box_gt_index": index}
+
+
+def test_sparse_pairs_give_the_dense_assignment():
+    """Random scenes on an anchor lattice of two classes, with ignore regions, turned boxes and
+    padding: the assignment from overlapping pairs only equals the dense one."""
+    from st3d_plugin.models.anchors import AnchorGenerator
+
+    configs = [{"class_name": name, "anchor_sizes": [size], "anchor_rotations": [0, 1.57],
+                "anchor_bottom_heights": [-1.7], "feature_map_stride": 2,
+                "matched_threshold": m, "unmatched_threshold": u}
+               for name, size, m, u in (("Car", [3.9, 1.6, 1.5], 0.6, 0.45),
+                                        ("Cyclist", [1.8, 0.6, 1.7], 0.5, 0.35))]
+    table = AnchorGenerator([0, -16, -3, 32, 16, 1], configs, ["Car", "Cyclist"]).generate((40, 40))
+    assigner_ = AnchorTargetAssigner(table["anchors"], table["classes"],
+                                     table["matched_threshold"], table["unmatched_threshold"],
+                                     ResidualCoder())
+    generator = torch.Generator().manual_seed(7)
+    for trial in range(6):
+        count = 12
+        boxes = torch.zeros(3, count, 8)
+        boxes[..., 0] = torch.rand(3, count, generator=generator) * 34 - 1
+        boxes[..., 1] = torch.rand(3, count, generator=generator) * 34 - 17
+        boxes[..., 3] = 1.5 + torch.rand(3, count, generator=generator) * 3
+        boxes[..., 4] = 0.6 + torch.rand(3, count, generator=generator) * 1.4
+        boxes[..., 5] = 1.5
+        boxes[..., 6] = (torch.rand(3, count, generator=generator) - 0.5) * 7
+        boxes[..., 7] = torch.randint(1, 3, (3, count), generator=generator).float()
+        boxes[:, ::4, 7] *= -1  # ignore regions
+        boxes[1, 8:] = 0  # padding rows
+        boxes[2] = 0 if trial == 5 else boxes[2]  # a frame without boxes
+        if trial == 4:
+            boxes[0, 1, :7] = boxes[0, 0, :7]  # a duplicate box: ties
+        out = assigner_.assign(boxes)
+        expected = _dense_reference(assigner_, boxes)
+        assert torch.equal(out["box_cls_labels"], expected["box_cls_labels"]), trial
+        assert torch.equal(out["box_gt_index"], expected["box_gt_index"]), trial

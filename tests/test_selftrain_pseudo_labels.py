@@ -37,6 +37,12 @@ def test_score_bands_drop_negatives_and_mark_ignored():
     np.testing.assert_array_equal(per_class.boxes[:, 7], [1, -2])
     with pytest.raises(InputError, match="NEG_THRESH"):
         score_bands(boxes, np.ones(4, int), np.ones(4), score_thresh=[0.2], neg_thresh=[0.5])
+    turned = boxes.copy()
+    turned[:, 6] = [7.81, -8.08, np.pi, 0.5]
+    headings = score_bands(turned, np.ones(4, int), np.ones(4), score_thresh=[0.6],
+                           neg_thresh=[0.2]).boxes[:, 6]
+    np.testing.assert_allclose(headings, [7.81 - 2 * np.pi, -8.08 + 2 * np.pi, -np.pi, 0.5],
+                               atol=1e-5)
 
 
 @pytest.mark.parametrize("name", ["consistency_ensemble", "bipartite_ensemble", "nms_ensemble"])

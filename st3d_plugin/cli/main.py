@@ -15,6 +15,7 @@ from st3d_plugin.errors import InputError
 COMMAND_GROUPS = (
     "beams",
     "simulate",
+    "database",
     "train",
     "test",
     "eval",

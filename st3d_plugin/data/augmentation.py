@@ -6,6 +6,10 @@ low-beam version, a subset of its points) moves every point exactly as the full 
 corresponding point moved: world ops are point-wise, and object ops act by membership in the boxes
 as they were at that step, which is a property of each point alone.
 
+gt_sampling (data/gt_sampling.py) is not run here: the dataset runs it on the raw scan, before the
+camera crop, and its record entry (the pasted objects) replays as nothing, since a scan made from
+the composed raw scan holds the pasted points already.
+
 The magnitudes of the four ST3D curriculum ops (world rotation and scaling, object rotation and
 scaling) are multiplied by an ``intensity`` given per call, so a curriculum can change them between
 epochs without rebuilding anything (ST3D's ``re_prepare(intensity=...)``).
@@ -167,6 +171,9 @@ def _replay_objects(points: np.ndarray, entry: Entry) -> Tuple[np.ndarray, np.nd
 
 
 _REPLAY: Dict[str, Callable[[np.ndarray, Entry], Tuple[np.ndarray, np.ndarray]]] = {
+    # the paste of database objects happened on the raw scan, before the camera crop and any
+    # pseudo low-beam thinning: a scan made from that composed raw scan holds them already
+    "gt_sampling": lambda p, e: (p, _all_rows(p)),
     "world_flip": lambda p, e: (flip_points(p, e["axis"]), _all_rows(p)),
     "world_rotation": lambda p, e: (rotate_points(p, e["angle"]), _all_rows(p)),
     "world_scaling": lambda p, e: (scale_points(p, e["scale"]), _all_rows(p)),
@@ -305,10 +312,16 @@ OPS: Dict[str, OpSpec] = {
 }
 
 
+# ops the dataset runs on the frame's raw scan, before the camera crop (data/gt_sampling.py):
+# the augmentor only hands them on, checked for their place in the list
+SCENE_OPS = ("gt_sampling",)
+
+
 def _check_op(cfg: Mapping[str, Any], where: str) -> None:
     name = cfg.get("NAME")
     if name not in OPS:
-        raise InputError(f"{where}: unknown augmentation NAME={name!r}; known: {sorted(OPS)}")
+        raise InputError(f"{where}: unknown augmentation NAME={name!r}; known: "
+                         f"{sorted(set(OPS) | set(SCENE_OPS))}")
     spec = OPS[name]
     for key in cfg:
         if key != "NAME" and key not in spec.required + spec.optional:
@@ -331,7 +344,11 @@ def _check_op(cfg: Mapping[str, Any], where: str) -> None:
 
 
 class DataAugmentor:
-    """The configured op queue (``DATA_AUGMENTOR``: AUG_CONFIG_LIST, DISABLE_AUG_LIST)."""
+    """The configured op queue (``DATA_AUGMENTOR``: AUG_CONFIG_LIST, DISABLE_AUG_LIST).
+
+    ``scene_ops`` holds the enabled :data:`SCENE_OPS` entries as (where, cfg) for the dataset; a
+    disabled one is not checked, as OpenPCDet skips it (ST3D's target configs disable a
+    gt_sampling whose database belongs to the source)."""
 
     def __init__(self, augmentor_cfg: Optional[Mapping[str, Any]]):
         augmentor_cfg = augmentor_cfg or {}
@@ -341,8 +358,18 @@ class DataAugmentor:
                                  f"['AUG_CONFIG_LIST', 'DISABLE_AUG_LIST']")
         disabled = set(augmentor_cfg.get("DISABLE_AUG_LIST") or ())
         self.ops: List[Mapping[str, Any]] = []
+        self.scene_ops: List[Tuple[str, Mapping[str, Any]]] = []
         for i, cfg in enumerate(augmentor_cfg.get("AUG_CONFIG_LIST") or ()):
-            _check_op(cfg, f"DATA_AUGMENTOR.AUG_CONFIG_LIST[{i}]")
+            where = f"DATA_AUGMENTOR.AUG_CONFIG_LIST[{i}]"
+            if cfg.get("NAME") in SCENE_OPS:
+                if i != 0:
+                    raise InputError(f"{where}: {cfg['NAME']} should come first in "
+                                     f"AUG_CONFIG_LIST: it pastes objects into the raw scan, "
+                                     f"before the camera crop and every other op")
+                if cfg["NAME"] not in disabled:
+                    self.scene_ops.append((where, cfg))
+                continue
+            _check_op(cfg, where)
             if cfg["NAME"] not in disabled:
                 self.ops.append(cfg)
 

@@ -8,6 +8,12 @@ Randomness (augmentation, shuffling) comes from a generator seeded by (seed, epo
 sample is the same whichever worker builds it; ``set_epoch`` and ``set_augmentation_intensity`` go
 through shared memory, so they reach persistent loader workers too.
 
+A sample is made in two steps: ``raw_frame`` (the raw scan, its ring labels, boxes and class ids,
+with the ground-truth database's objects pasted in when gt_sampling is configured and training)
+and ``sample_from_frame`` (camera crop, the other augmentation ops, encoding, processor). The
+middle-domain wrapper takes the raw frame from the first step, so its pseudo low-beam scans are
+thinned from the same composed scan.
+
 A frame left with no points after the FOV and range filters is not an error: it becomes a sample
 with zero points and zero voxels (and a logged warning), which ``collate_batch`` accepts.
 """
@@ -16,6 +22,7 @@ from __future__ import annotations
 import logging
 import multiprocessing
 import os
+from dataclasses import dataclass
 from pathlib import Path
 from typing import (TYPE_CHECKING, Any, Callable, Dict, List, Mapping, Optional, Sequence,
                     Tuple, Union)
@@ -24,11 +31,13 @@ import numpy as np
 
 from st3d_plugin.beams.pointio import read_points
 from st3d_plugin.data.augmentation import AugmentationRecord, DataAugmentor
+from st3d_plugin.data.gt_sampling import GtSampler, parse_config
+from st3d_plugin.data.kitti_files import frame_file, label_objects, read_ring, read_split
 from st3d_plugin.data.processor import DataProcessor, PointFeatureEncoder, take_points
 from st3d_plugin.errors import InputError
-from st3d_plugin.formats.kitti import (Annotations, Calibration, boxes_camera_to_lidar,
-                                       boxes_lidar_to_camera, boxes_to_image, empty_annotations,
-                                       fov_mask, read_calib, read_label, write_label)
+from st3d_plugin.formats.kitti import (Annotations, Calibration, boxes_lidar_to_camera,
+                                       boxes_to_image, empty_annotations, fov_mask,
+                                       observation_angle, read_calib, read_label, write_label)
 from st3d_plugin.ops.box_np import limit_period
 
 if TYPE_CHECKING:
@@ -42,6 +51,22 @@ LOG = logging.getLogger(__name__)
 KNOWN_KEYS = ("DATASET", "DATA_PATH", "POINT_CLOUD_RANGE", "DATA_SPLIT", "FOV_POINTS_ONLY",
               "IMAGE_SHAPE", "DATA_AUGMENTOR", "POINT_FEATURE_ENCODING", "DATA_PROCESSOR")
 DEFAULT_IMAGE_SHAPE = (375, 1242)  # (height, width), KITTI's
+
+
+@dataclass
+class RawFrame:
+    """A frame's scene before the camera crop and the augmentation ops: the raw scan (N, C)
+    (the pasted database objects' points first when gt_sampling ran), its ring labels, LiDAR
+    boxes (M, 7) and class ids (M,) as ``KittiDataset._objects`` gives them, and the record entry
+    of the paste (None: nothing pasted)."""
+
+    frame_id: str
+    points: np.ndarray
+    ring: Optional[np.ndarray]
+    boxes: np.ndarray
+    class_ids: np.ndarray
+    calib: Calibration
+    paste_entry: Optional[Dict[str, Any]] = None
 
 
 class KittiDataset:
@@ -65,12 +90,7 @@ class KittiDataset:
         if split is None and mode not in splits:
             raise InputError(f"DATA_SPLIT={dict(splits)} lacks the {mode!r} split")
         self.split = split or splits[mode]
-        split_file = self.root / "ImageSets" / f"{self.split}.txt"
-        try:
-            self.frame_ids = [line.strip() for line in split_file.read_text().splitlines()
-                              if line.strip()]
-        except OSError as exc:
-            raise InputError(f"{split_file}: cannot read split file ({exc.strerror})") from exc
+        self.frame_ids = read_split(self.root, self.split)
         if "POINT_CLOUD_RANGE" not in dataset_cfg:
             raise InputError("dataset config: POINT_CLOUD_RANGE is missing")
         self.point_cloud_range = np.asarray(dataset_cfg["POINT_CLOUD_RANGE"], dtype=np.float64)
@@ -83,6 +103,12 @@ class KittiDataset:
         self.fov_points_only = bool(dataset_cfg.get("FOV_POINTS_ONLY", True))
         self.encoder = PointFeatureEncoder(dataset_cfg.get("POINT_FEATURE_ENCODING"))
         self.augmentor = DataAugmentor(dataset_cfg.get("DATA_AUGMENTOR"))  # applied in training
+        # gt_sampling: its keys checked always, its database loaded for training only (OpenPCDet)
+        self.gt_sampler: Optional[GtSampler] = None
+        for where, op_cfg in self.augmentor.scene_ops:
+            sampling = parse_config(op_cfg, where)
+            if training:
+                self.gt_sampler = GtSampler(sampling, self.root, self.class_names, where)
         self.processor = DataProcessor(dataset_cfg.get("DATA_PROCESSOR"), self.point_cloud_range,
                                        training)
         self.voxel_size = self.processor.voxel_size
@@ -111,23 +137,13 @@ class KittiDataset:
 
     # ---- files ----
     def _file(self, folder: str, frame_id: str, suffix: str) -> Path:
-        return self.root / "training" / folder / f"{frame_id}{suffix}"
+        return frame_file(self.root, folder, frame_id, suffix)
 
     def get_lidar(self, frame_id: str) -> np.ndarray:
         return read_points(self._file("velodyne", frame_id, ".bin"))
 
     def get_ring(self, frame_id: str, num_points: int) -> Optional[np.ndarray]:
-        path = self._file("ring", frame_id, ".npy")
-        if not path.is_file():
-            return None
-        try:
-            ring = np.load(path, allow_pickle=False)
-        except (OSError, ValueError) as exc:
-            raise InputError(f"{path}: cannot read ring labels ({exc})") from exc
-        if ring.shape != (num_points,):
-            raise InputError(f"{path}: ring labels have shape {ring.shape}, expected "
-                             f"({num_points},) like the scan")
-        return ring
+        return read_ring(self._file("ring", frame_id, ".npy"), num_points)
 
     def get_calib(self, frame_id: str) -> Calibration:
         return read_calib(self._file("calib", frame_id, ".txt"))
@@ -139,30 +155,51 @@ class KittiDataset:
     def __len__(self) -> int:
         return len(self.frame_ids)
 
-    def _rng(self, index: int) -> np.random.Generator:
+    def sample_rng(self, index: int) -> np.random.Generator:
+        """The sample's one generator, seeded by (seed, epoch, index): both steps draw from it."""
         return np.random.default_rng([self.seed, int(self._state[0]), index])
 
     def __getitem__(self, index: int) -> Dict[str, Any]:
         """points (N, C) float32, ring (N,) when the sidecar exists, voxels (V, P, C),
         voxel_coords (V, 3) [z, y, x], voxel_num_points (V,), gt_boxes (M, 8) float32 [box, class
         id 1..K], gt_names (M,), frame_id, aug_record, use_lead_xyz."""
+        rng = self.sample_rng(index)
+        return self.sample_from_frame(self.raw_frame(index, rng), rng)
+
+    def raw_frame(self, index: int, rng: np.random.Generator) -> RawFrame:
+        """The frame's raw scene; in training with gt_sampling, the database objects drawn from
+        ``rng`` are pasted into the raw scan (before any crop or thinning)."""
         frame_id = self.frame_ids[index]
-        raw = self.get_lidar(frame_id)
-        sample: Dict[str, Any] = {"points": raw, "frame_id": frame_id, "use_lead_xyz": True}
-        ring = self.get_ring(frame_id, len(raw))
-        if ring is not None:
-            sample["ring"] = ring
+        points = self.get_lidar(frame_id)
+        ring = self.get_ring(frame_id, len(points))
         calib = self.get_calib(frame_id)
-        if self.fov_points_only:
-            take_points(sample, np.flatnonzero(fov_mask(raw, calib, self.image_shape)))
         boxes, class_ids = self._objects(frame_id, calib)
+        frame = RawFrame(frame_id, points, ring, boxes, class_ids, calib)
+        if self.training and self.gt_sampler is not None:
+            paste = self.gt_sampler(frame_id, points, ring, boxes, class_ids, rng)
+            if paste is not None:
+                frame = RawFrame(frame_id, paste.points, paste.ring, paste.boxes,
+                                 paste.class_ids, calib, paste.entry)
+        return frame
+
+    def sample_from_frame(self, frame: RawFrame, rng: np.random.Generator) -> Dict[str, Any]:
+        """Camera crop, the augmentation ops (training), features and the point processor; the
+        frame itself is left as it is (the middle domain thins it afterwards)."""
+        sample: Dict[str, Any] = {"points": frame.points, "frame_id": frame.frame_id,
+                                  "use_lead_xyz": True}
+        if frame.ring is not None:
+            sample["ring"] = frame.ring
+        if self.fov_points_only:
+            take_points(sample, np.flatnonzero(fov_mask(frame.points, frame.calib,
+                                                        self.image_shape)))
+        boxes, class_ids = frame.boxes.copy(), frame.class_ids
         selected = class_ids != 0
-        rng = self._rng(index)
-        record = AugmentationRecord()
+        record = AugmentationRecord([] if frame.paste_entry is None else [frame.paste_entry])
         if self.training and self.augmentor.ops:
             state = self.augmentor(sample["points"], boxes, selected, rng, float(self._state[1]))
             take_points(sample, state.kept)
-            sample["points"], boxes, record = state.points, state.boxes, state.record
+            sample["points"], boxes = state.points, state.boxes
+            record.entries.extend(state.record.entries)
             boxes[:, 6] = limit_period(boxes[:, 6])
         class_ids = class_ids[selected]
         sample["gt_boxes"] = np.column_stack([boxes[selected], class_ids]).astype(np.float32) \
@@ -173,7 +210,7 @@ class KittiDataset:
         self.processor(sample, rng)
         if len(sample["points"]) == 0:
             LOG.warning("frame %s of %s has no points after filtering; it gives an empty sample",
-                        frame_id, self.root)
+                        frame.frame_id, self.root)
         return sample
 
     def _objects(self, frame_id: str, calib: Calibration) -> Tuple[np.ndarray, np.ndarray]:
@@ -190,10 +227,8 @@ class KittiDataset:
                                  f"{len(self.class_names)}, one per box")
             return boxes, class_ids
         annos = self.get_annotations(frame_id)
-        objects = annos["name"] != "DontCare"
-        names = annos["name"][objects]
-        boxes = boxes_camera_to_lidar(annos["location"][objects], annos["dimensions"][objects],
-                                      annos["rotation_y"][objects], calib)
+        rows, boxes = label_objects(annos, calib)
+        names = annos["name"][rows]
         class_ids = np.array([self.class_names.index(n) + 1 if n in self.class_names else 0
                               for n in names], np.float32)
         return boxes, class_ids
@@ -219,7 +254,7 @@ class KittiDataset:
         annos.update(
             name=np.array(self.class_names)[labels - 1], truncated=np.zeros(len(boxes)),
             occluded=np.zeros(len(boxes)),
-            alpha=-np.arctan2(-boxes[:, 1], boxes[:, 0]) + rotation_y,
+            alpha=observation_angle(boxes, rotation_y),
             bbox=boxes_to_image(boxes, calib, self.image_shape), dimensions=dimensions,
             location=location, rotation_y=rotation_y, score=scores)
         return annos

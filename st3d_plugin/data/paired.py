@@ -1,9 +1,13 @@
 """The middle domain of LiDAR Distillation: every frame as the teacher's scan and the stage's
 pseudo low-beam scan, both under the one augmentation the frame drew.
 
-The wrapped dataset builds its usual sample from the full scan; its augmentation record is then
-replayed on the pseudo scan (the rows the beam toolkit keeps of the same raw scan, or the frame's
-file in an offline folder written by ``st3d-ld beams downsample``). Replay is point-wise, so the
+The wrapped dataset builds the frame's raw scene (``raw_frame``: the raw scan, with the
+ground-truth database's objects pasted in when gt_sampling is on) and its usual sample from it; its
+augmentation record is then replayed on the pseudo scan (the rows the beam toolkit keeps of that
+same composed raw scan, or the frame's file in an offline folder written by
+``st3d-ld beams downsample``). So a pasted object keeps, in the pseudo scan, exactly its points that
+the thinning keeps, on its own lasers (its ring labels come with it from the database; without
+ring labels the labeller labels the composed scan). Replay is point-wise, so the
 pseudo scan's points are, bit for bit, the full scan's corresponding points after augmentation.
 Each scan is range-masked, shuffled and voxelised on its own by the wrapped dataset's processor.
 
@@ -30,7 +34,7 @@ from st3d_plugin.beams.plan import Stage
 from st3d_plugin.beams.pointio import read_points
 from st3d_plugin.beams.sensor_labeller import SensorLabeller
 from st3d_plugin.data.augmentation import AugmentationRecord
-from st3d_plugin.data.kitti_dataset import KittiDataset, PathLike, fov_mask
+from st3d_plugin.data.kitti_dataset import KittiDataset, PathLike, RawFrame, fov_mask
 from st3d_plugin.data.processor import take_points
 from st3d_plugin.errors import InputError
 
@@ -104,6 +108,10 @@ class MiddleDomainDataset:
         for name, folder in (offline_dirs or {}).items():
             if name in used:
                 self.offline_dirs[name] = check_offline_folder(folder, used[name])
+        if self.offline_dirs and base.gt_sampler is not None:
+            raise InputError(f"offline pseudo scans {sorted(self.offline_dirs)} were thinned from "
+                             f"the files, without the objects gt_sampling pastes into each frame: "
+                             f"downsample online (no OFFLINE_DIRS) or disable gt_sampling")
 
     # ---- what the loop, the builder and the evaluator read from a dataset ----
     def __len__(self) -> int:
@@ -164,16 +172,18 @@ class MiddleDomainDataset:
         return self.labeller.labels(raw, ring=ring, seed=frame_seed(frame_id, self.seed),
                                     source=source)
 
-    def _pseudo_scans(self, frame_id: str, stages: Sequence[Stage]) -> Dict[str, Dict[str, Any]]:
-        """Per stage, the kept raw rows (and ring) before the FOV filter and augmentation."""
+    def _pseudo_scans(self, frame: RawFrame, stages: Sequence[Stage]
+                      ) -> Dict[str, Dict[str, Any]]:
+        """Per stage, the kept rows (and ring) of the frame's raw scene, before the FOV filter
+        and augmentation."""
+        frame_id = frame.frame_id
         scans: Dict[str, Dict[str, Any]] = {}
         online = [st for st in stages if st.name not in self.offline_dirs]
         for st in stages:
             if st.name in self.offline_dirs:
                 scans[st.name] = {"points": self._offline_scan(st.name, frame_id)}
         if online:
-            raw = self.base.get_lidar(frame_id)
-            ring = self.base.get_ring(frame_id, len(raw))
+            raw, ring = frame.points, frame.ring
             labels = self._labels(raw, ring, frame_id)
             for st in online:
                 keep = select_points(raw, labels, st, seed=frame_seed(frame_id, self.seed),
@@ -202,10 +212,12 @@ class MiddleDomainDataset:
         return base.processor(scan, rng)
 
     def __getitem__(self, index: int) -> Dict[str, Any]:
-        full = self.base[index]
+        rng = self.base.sample_rng(index)  # one stream, as base[index]: the same paste and sample
+        frame = self.base.raw_frame(index, rng)
+        full = self.base.sample_from_frame(frame, rng)
         wanted = [self.stage] + ([self.teacher_stage] if self.with_teacher and
                                  self.teacher_stage is not None else [])
-        scans = self._pseudo_scans(full["frame_id"], wanted)
+        scans = self._pseudo_scans(frame, wanted)
         student = self._finish(scans[self.stage.name], full, 0)
         if not self.with_teacher:
             return student

@@ -19,7 +19,7 @@ import numpy as np
 
 from st3d_plugin.errors import InputError
 from st3d_plugin.eval.overlap import camera_boxes, paired_box_overlaps, paired_image_overlap
-from st3d_plugin.formats.kitti import Annotations
+from st3d_plugin.formats.kitti import MAX_OCCLUSION, MAX_TRUNCATION, MIN_HEIGHT, Annotations
 
 Results = Dict[str, Dict[str, Dict[str, Dict[str, float]]]]
 
@@ -27,9 +27,6 @@ DEFAULT_MIN_OVERLAP = {"Car": 0.7, "Pedestrian": 0.5, "Cyclist": 0.5, "Van": 0.7
                        "Person_sitting": 0.5, "Truck": 0.7}
 NEIGHBOUR_CLASS = {"car": "van", "pedestrian": "person_sitting"}
 DIFFICULTIES = ("easy", "moderate", "hard")
-MIN_HEIGHT = (40, 25, 25)
-MAX_OCCLUSION = (0, 1, 2)
-MAX_TRUNCATION = (0.15, 0.3, 0.5)
 METRICS = ("bbox", "bev", "3d")
 NUM_SAMPLE_POINTS = 41
 NO_ALPHA = -10  # the alpha value that marks detections without an observation angle

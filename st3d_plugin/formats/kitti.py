@@ -22,6 +22,12 @@ from st3d_plugin.ops.box_np import boxes_to_corners_np
 PathLike = Union[str, os.PathLike]
 Annotations = Dict[str, np.ndarray]
 
+# The devkit's difficulty limits (easy, moderate, hard): an object of a level is taller than
+# MIN_HEIGHT pixels in the image and at most MAX_OCCLUSION occluded, MAX_TRUNCATION truncated.
+MIN_HEIGHT = (40, 25, 25)
+MAX_OCCLUSION = (0, 1, 2)
+MAX_TRUNCATION = (0.15, 0.3, 0.5)
+
 
 @dataclass(frozen=True)
 class Calibration:
@@ -148,6 +154,19 @@ def format_label_lines(annos: Annotations) -> list[str]:
     return lines
 
 
+def difficulty_levels(annos: Annotations) -> np.ndarray:
+    """Each object's KITTI difficulty: 0 easy, 1 moderate, 2 hard, -1 none (the easiest level
+    whose limits it meets). The limits are the evaluator's, so a database filtered by difficulty
+    and the AP of a difficulty count the same objects."""
+    height = annos["bbox"][:, 3] - annos["bbox"][:, 1]
+    level = np.full(len(height), -1, dtype=np.int64)
+    for lvl in reversed(range(len(MIN_HEIGHT))):  # the limits loosen with the level
+        meets = ((annos["occluded"] <= MAX_OCCLUSION[lvl])
+                 & (annos["truncated"] <= MAX_TRUNCATION[lvl]) & (height > MIN_HEIGHT[lvl]))
+        level[meets] = lvl
+    return level
+
+
 def write_label(path: PathLike, annos: Annotations) -> None:
     """Write a label file (or a detection file when ``annos`` has a ``score``) atomically."""
     lines = format_label_lines(annos)
@@ -165,15 +184,27 @@ def boxes_camera_to_lidar(location: np.ndarray, dimensions_lhw: np.ndarray,
     return np.column_stack([xyz, l, w, h, heading])
 
 
+def wrap_angle(angle: np.ndarray) -> np.ndarray:
+    """Angles in [-pi, pi), the range of KITTI's rotation_y and alpha."""
+    return (np.asarray(angle) + np.pi) % (2 * np.pi) - np.pi
+
+
 def boxes_lidar_to_camera(boxes: np.ndarray, calib: Calibration
                           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """LiDAR boxes -> (location bottom centre, dimensions l h w, rotation_y) in the camera frame."""
+    """LiDAR boxes -> (location bottom centre, dimensions l h w, rotation_y in [-pi, pi)) in the
+    camera frame (a detector's heading may lie anywhere; KITTI's files hold [-pi, pi])."""
     bottom = boxes[:, :3].copy()
     bottom[:, 2] -= boxes[:, 5] / 2
     location = calib.lidar_to_rect(bottom)
     dimensions = boxes[:, [3, 5, 4]]
-    rotation_y = -boxes[:, 6] - np.pi / 2
+    rotation_y = wrap_angle(-boxes[:, 6] - np.pi / 2)
     return location, dimensions, rotation_y
+
+
+def observation_angle(boxes: np.ndarray, rotation_y: np.ndarray) -> np.ndarray:
+    """KITTI's alpha of LiDAR boxes (the camera's viewing angle removed from rotation_y), in
+    [-pi, pi)."""
+    return wrap_angle(-np.arctan2(-boxes[:, 1], boxes[:, 0]) + rotation_y)
 
 
 def fov_mask(points: np.ndarray, calib: Calibration, image_shape: Sequence[int]) -> np.ndarray:

@@ -10,7 +10,7 @@ Everything the losses need comes from the batch dict (no state is kept between f
 from __future__ import annotations
 
 import math
-from typing import Dict, Sequence
+from typing import Dict, Sequence, Tuple
 
 import torch
 import torch.nn.functional as F
@@ -56,11 +56,16 @@ def _check_supported(model_cfg: Dict) -> None:
                          f"{sorted(unknown)}; known: {sorted(_DEFAULT_LOSS_WEIGHTS)}")
 
 
-def _conv1x1(pixels: torch.Tensor, conv: nn.Conv2d) -> torch.Tensor:
-    """A 1x1 conv as the matrix product it is, on (B, H, W, C) pixels, giving (B, H, W, out):
-    OpenPCDet's layout after its permute, without the copy; several times faster on a CPU for the
-    head's few output channels."""
-    return F.linear(pixels, conv.weight.flatten(1), conv.bias)
+def _conv1x1(pixels: torch.Tensor, convs: Sequence[nn.Conv2d]) -> Tuple[torch.Tensor, ...]:
+    """1x1 convs on the same map as one matrix product, on (B, H, W, C) pixels, giving each
+    (B, H, W, out): OpenPCDet's layout after its permute, without the copy. On a CPU that is
+    several times faster than separate convs with their few output channels (and one backward
+    product instead of four, whose input gradients would then be summed)."""
+    weight = torch.cat([conv.weight.flatten(1) for conv in convs])
+    bias = torch.cat([conv.bias for conv in convs])
+    out = F.linear(pixels, weight, bias)
+    return tuple(part.contiguous() for part in
+                 torch.split(out, [conv.out_channels for conv in convs], dim=-1))
 
 
 @DENSE_HEAD.register
@@ -121,13 +126,15 @@ class AnchorHeadSingle(nn.Module):
                              "feature_map_stride match the backbone's output stride")
         num = self.anchors.shape[0]
         pixels = features.permute(0, 2, 3, 1)  # (B, H, W, C); a view of channels-last maps
-        cls_preds = _conv1x1(pixels, self.conv_cls)
-        box_preds = _conv1x1(pixels, self.conv_box)
+        convs = [c for c in (self.conv_cls, self.conv_box, self.conv_dir_cls, self.conv_iou)
+                 if c is not None]
+        outputs = iter(_conv1x1(pixels, convs))
+        cls_preds, box_preds = next(outputs), next(outputs)
         batch["cls_preds"], batch["box_preds"] = cls_preds, box_preds
         if self.conv_dir_cls is not None:
-            batch["dir_cls_preds"] = _conv1x1(pixels, self.conv_dir_cls)
+            batch["dir_cls_preds"] = next(outputs)
         if self.conv_iou is not None:
-            iou_preds = _conv1x1(pixels, self.conv_iou)
+            iou_preds = next(outputs)
             batch["iou_preds"] = iou_preds
             batch["batch_iou_preds"] = iou_preds.view(b, num)
         batch["batch_cls_preds"] = cls_preds.view(b, num, self.num_class).float()

@@ -1,8 +1,9 @@
 """Anchor targets as OpenPCDet's AxisAlignedTargetAssigner: anchors and boxes are matched by the
 "nearest BEV" IoU (each box turned to its nearer axis, then axis-aligned rectangles compared), as
 OpenPCDet does: exact where both boxes lie at 0 or 90 degrees, as anchors do, and an
-approximation for turned boxes that costs a small fraction of the exact rotated IoU between
-every anchor and every box (which this module computed before, 70 of a step's 850 ms).
+approximation for turned boxes. Only the (anchor, box) pairs whose rectangles overlap are
+computed, found by binary search on the anchors' x (this module once computed the exact rotated
+IoU between every anchor and every box: 70 of a training step's 850 ms).
 
 Per frame and class: an anchor whose best IoU with a ground-truth box of its class is
 >= matched_threshold is positive, < unmatched_threshold is background, in between is ignored,
@@ -13,14 +14,52 @@ and each box's best anchor(s) are forced positive. Two additions for self-traini
 """
 from __future__ import annotations
 
-from typing import Dict
+import math
+from typing import Dict, Tuple
 
 import torch
 
 from st3d_plugin.ops.box_coder import ResidualCoder
-from st3d_plugin.ops.iou import nearest_bev_iou
 
 IGNORE = -1  # label of anchors that get no classification loss
+
+
+def aligned_extents(boxes: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+    """(N, 2) low and high BEV corners of boxes turned to their nearer axis (OpenPCDet's
+    boxes3d_lidar_to_aligned_bev_boxes)."""
+    turn = torch.remainder(boxes[:, 6] + math.pi / 2, math.pi) - math.pi / 2  # [-pi/2, pi/2)
+    along_x = (turn.abs() < math.pi / 4)[:, None]
+    size = torch.where(along_x, boxes[:, 3:5], boxes[:, [4, 3]])
+    return boxes[:, 0:2] - size / 2, boxes[:, 0:2] + size / 2
+
+
+def _overlapping_pairs(anchor_low: torch.Tensor, anchor_high: torch.Tensor,
+                       box_low: torch.Tensor, box_high: torch.Tensor
+                       ) -> Tuple[torch.Tensor, torch.Tensor]:
+    """(anchor, box) index pairs whose aligned rectangles overlap: the only pairs with a
+    positive nearest-BEV IoU. Anchors sorted by x give each box a slice of candidates by binary
+    search; the y overlap then filters the slice."""
+    centre = (anchor_low[:, 0] + anchor_high[:, 0]) / 2
+    reach = ((anchor_high[:, 0] - anchor_low[:, 0]) / 2).max()
+    order = torch.argsort(centre)
+    sorted_centre = centre[order].contiguous()
+    first = torch.searchsorted(sorted_centre, (box_low[:, 0] - reach).contiguous())
+    last = torch.searchsorted(sorted_centre, (box_high[:, 0] + reach).contiguous(), right=True)
+    counts = (last - first).clamp(min=0)
+    box = torch.repeat_interleave(torch.arange(len(box_low), device=box_low.device), counts)
+    start = torch.repeat_interleave(first - (torch.cumsum(counts, 0) - counts), counts)
+    anchor = order[start + torch.arange(len(box), device=box_low.device)]
+    keep = ((anchor_low[anchor] < box_high[box]) & (box_low[box] < anchor_high[anchor])).all(1)
+    return anchor[keep], box[keep]
+
+
+def _pair_iou(anchor_low: torch.Tensor, anchor_high: torch.Tensor, box_low: torch.Tensor,
+              box_high: torch.Tensor) -> torch.Tensor:
+    """(P,) IoU of paired axis-aligned rectangles."""
+    extent = (torch.minimum(anchor_high, box_high) - torch.maximum(anchor_low, box_low)).clamp(0)
+    inter = extent[:, 0] * extent[:, 1]
+    union = (anchor_high - anchor_low).prod(1) + (box_high - box_low).prod(1) - inter
+    return inter / union.clamp(min=torch.finfo(inter.dtype).tiny)
 
 
 class AnchorTargetAssigner:
@@ -38,7 +77,11 @@ class AnchorTargetAssigner:
     def assign(self, gt_boxes: torch.Tensor) -> Dict[str, torch.Tensor]:
         """``gt_boxes`` (B, M, 8) -> box_cls_labels (B, N) long, box_reg_targets (B, N, code),
         box_gt_index (B, N) long: the gt row an anchor was matched to (positives and the
-        in-between band of real boxes), -1 otherwise. Vectorised over the batch."""
+        in-between band of real boxes), -1 otherwise.
+
+        Only overlapping (anchor, box) pairs are computed (:func:`_overlapping_pairs`), all
+        frames at once: per anchor and frame the best box (the lowest row among equal IoUs, as
+        a dense argmax gives), per box its best anchors; an anchor no box overlaps has IoU 0."""
         batch_size, num_boxes = gt_boxes.shape[:2]
         num_anchors = self.anchors.shape[0]
         device = self.anchors.device
@@ -47,15 +90,33 @@ class AnchorTargetAssigner:
         labels = torch.zeros(batch_size, num_anchors, dtype=torch.long, device=device)
         gt_index = torch.full((batch_size, num_anchors), -1, dtype=torch.long, device=device)
         frames = torch.arange(batch_size, device=device)[:, None]
-        for cls in torch.unique(gt_classes.abs()[gt_classes != 0]).tolist():
+        flat_gt = gt[..., :7].reshape(-1, 7)
+        flat_cls = gt_classes.reshape(-1)
+        anchor_low, anchor_high = aligned_extents(self.anchors)
+        for cls in torch.unique(flat_cls.abs()[flat_cls != 0]).tolist():
             anchor_idx = torch.nonzero(self.anchor_classes == cls, as_tuple=True)[0]
-            if not len(anchor_idx):
+            rows = torch.nonzero(flat_cls.abs() == cls, as_tuple=True)[0]  # (R,) flat gt rows
+            if not len(anchor_idx) or not len(rows):
                 continue
-            of_class = gt_classes.abs() == cls  # (B, M)
-            iou = nearest_bev_iou(self.anchors[anchor_idx], gt[..., :7].reshape(-1, 7))
-            iou = iou.view(-1, batch_size, num_boxes).permute(1, 0, 2)  # (B, Na, M)
-            iou = iou * of_class[:, None, :]
-            best_iou, best_box = iou.max(dim=2)
+            box_low, box_high = aligned_extents(flat_gt[rows])
+            a_low, a_high = anchor_low[anchor_idx], anchor_high[anchor_idx]
+            pair_anchor, pair_box = _overlapping_pairs(a_low, a_high, box_low, box_high)
+            iou = _pair_iou(a_low[pair_anchor], a_high[pair_anchor], box_low[pair_box],
+                            box_high[pair_box])
+            positive_iou = iou > 0
+            pair_anchor, pair_box, iou = (pair_anchor[positive_iou], pair_box[positive_iou],
+                                          iou[positive_iou])
+            flat_row = rows[pair_box]
+            frame, box_in_frame = flat_row // num_boxes, flat_row % num_boxes
+            na = len(anchor_idx)
+            key = frame * na + pair_anchor  # (frame, anchor of the class)
+            best_iou = torch.zeros(batch_size * na, dtype=iou.dtype, device=device)
+            best_iou.scatter_reduce_(0, key, iou, "amax")
+            tied = iou == best_iou[key]
+            best_box = torch.full((batch_size * na,), num_boxes, dtype=torch.long, device=device)
+            best_box.scatter_reduce_(0, key[tied], box_in_frame[tied], "amin")
+            best_box[best_box == num_boxes] = 0  # no overlapping box: row 0, as argmax of zeros
+            best_iou, best_box = best_iou.view(batch_size, na), best_box.view(batch_size, na)
             matched_thr = self.matched_threshold[anchor_idx]
             unmatched_thr = self.unmatched_threshold[anchor_idx]
             cls_labels = torch.full_like(best_box, IGNORE)
@@ -63,9 +124,10 @@ class AnchorTargetAssigner:
             cls_labels[best_iou >= matched_thr] = cls
             in_band = best_iou >= unmatched_thr
             # Force each box's best anchor(s) (ties included) onto that box, as OpenPCDet does.
-            box_best = iou.max(dim=1, keepdim=True).values  # (B, 1, M)
-            forced = (iou == box_best) & (box_best > 0)
-            f_frame, f_anchor, f_box = torch.nonzero(forced, as_tuple=True)
+            box_best = torch.zeros(len(rows), dtype=iou.dtype, device=device)
+            box_best.scatter_reduce_(0, pair_box, iou, "amax")
+            forced = iou == box_best[pair_box]
+            f_frame, f_anchor, f_box = frame[forced], pair_anchor[forced], box_in_frame[forced]
             best_box[f_frame, f_anchor] = f_box
             cls_labels[f_frame, f_anchor] = cls
             in_band[f_frame, f_anchor] = True

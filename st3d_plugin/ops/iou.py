@@ -9,7 +9,6 @@ bounded for all-pairs matrices of a few thousand boxes.
 """
 from __future__ import annotations
 
-import math
 from typing import Tuple
 
 import torch
@@ -96,27 +95,6 @@ def bev_iou_upper_bound(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
           - torch.maximum(a[..., 1] - hya, b[..., 1] - hyb)).clamp(min=0)
     area_a, area_b = a[..., 3] * a[..., 4], b[..., 3] * b[..., 4]
     inter = torch.minimum(wx * wy, torch.minimum(area_a, area_b))
-    return _ratio(inter, area_a, area_b)
-
-
-def nearest_bev_iou(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """(N, M) OpenPCDet's "nearest BEV" IoU, which its AxisAlignedTargetAssigner matches anchors
-    with: each box is turned to the nearer axis (its length along x when the heading, taken
-    modulo pi, is within 45 degrees of it, else along y) and the axis-aligned rectangles are
-    compared. Exact for boxes at 0 or 90 degrees, such as anchors; a cheap stand-in otherwise."""
-    def aligned(boxes: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
-        turn = torch.remainder(boxes[:, 6] + math.pi / 2, math.pi) - math.pi / 2  # [-pi/2, pi/2)
-        along_x = (turn.abs() < math.pi / 4)[:, None]
-        size = torch.where(along_x, boxes[:, 3:5], boxes[:, [4, 3]])
-        return boxes[:, 0:2] - size / 2, boxes[:, 0:2] + size / 2
-
-    low_a, high_a = aligned(a)
-    low_b, high_b = aligned(b.to(a.dtype))
-    extent = (torch.minimum(high_a[:, None, :], high_b[None, :, :])
-              - torch.maximum(low_a[:, None, :], low_b[None, :, :])).clamp(min=0)
-    inter = extent[..., 0] * extent[..., 1]
-    area_a = ((high_a - low_a).prod(dim=1))[:, None]
-    area_b = ((high_b - low_b).prod(dim=1))[None, :]
     return _ratio(inter, area_a, area_b)
 
 

@@ -19,6 +19,7 @@ import numpy as np
 
 from st3d_plugin.errors import InputError
 from st3d_plugin.fileio import atomic_write_bytes
+from st3d_plugin.ops.box_np import limit_period
 
 BOX_COLUMNS = 9  # box7, label (negative = ignored), score
 FILE_PATTERN = re.compile(r"ps_label_e(\d+)\.npz$")
@@ -86,7 +87,9 @@ def score_bands(boxes: np.ndarray, labels: np.ndarray, scores: np.ndarray,
                          f"{list(score_thresh)}")
     keep = scores >= neg
     signed = np.where(scores < pos, -labels, labels)[keep]
-    rows = np.column_stack([np.asarray(boxes, np.float32)[keep, :7], signed, scores[keep]])
+    kept = np.asarray(boxes, np.float32)[keep, :7].copy()
+    kept[:, 6] = limit_period(kept[:, 6], 0.5, 2 * np.pi)  # headings in [-pi, pi), as KITTI's
+    rows = np.column_stack([kept, signed, scores[keep]])
     n = int(keep.sum())
     cls = np.asarray(cls_scores, np.float32)[keep] if cls_scores is not None else scores[keep]
     iou = np.asarray(iou_scores, np.float32)[keep] if iou_scores is not None \

@@ -13,7 +13,8 @@ from typing import Tuple
 
 import numpy as np
 
-from st3d_plugin.formats.kitti import Annotations, Calibration, boxes_lidar_to_camera
+from st3d_plugin.formats.kitti import (Annotations, Calibration, boxes_lidar_to_camera,
+                                       observation_angle)
 from st3d_plugin.ops.box_np import boxes_to_corners_np
 from st3d_plugin.sim.raycast import Scene, cast
 
@@ -98,9 +99,8 @@ def annotate(scene: Scene, camera: Camera, mount_height: float
         "truncated": np.clip(1.0 - area_clip[keep] / np.maximum(area_full[keep], 1e-9), 0, 1),
         "occluded": np.searchsorted(OCCLUSION_LEVELS, occluded_fraction[keep],
                                     side="right").astype(float),
-        "alpha": -np.arctan2(-boxes[:, 1], boxes[:, 0]) + rotation_y,
+        "alpha": observation_angle(boxes, rotation_y),
         "bbox": clipped, "dimensions": dimensions, "location": location,
-        "rotation_y": (rotation_y + np.pi) % (2 * np.pi) - np.pi,
+        "rotation_y": rotation_y,
     }
-    annos["alpha"] = (annos["alpha"] + np.pi) % (2 * np.pi) - np.pi
     return annos, boxes, calib
