@@ -20,24 +20,11 @@ import json
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from st3d_plugin.eval.files import read_label_dirs
-from st3d_plugin.eval.overlap import camera_boxes
-from st3d_plugin.ops.iou import boxes_bev_iou
+from st3d_plugin.selftrain.calibration import best_overlaps
 
 EDGES = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
-
-
-def best_overlaps(gt: dict, det: dict, class_name: str) -> np.ndarray:
-    """(D,) best BEV IoU of each ``class_name`` detection with a ``class_name`` box."""
-    gt_mask, det_mask = gt["name"] == class_name, det["name"] == class_name
-    if not det_mask.any() or not gt_mask.any():
-        return np.zeros(int(det_mask.sum()))
-    boxes = [torch.from_numpy(camera_boxes(a["location"][m], a["dimensions"][m],
-                                           a["rotation_y"][m])).double()
-             for a, m in ((det, det_mask), (gt, gt_mask))]
-    return boxes_bev_iou(*boxes).max(dim=1).values.numpy()
 
 
 def main() -> None:

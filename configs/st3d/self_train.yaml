@@ -40,3 +40,13 @@ MEMORY_ENSEMBLE:
 OPTIMIZATION:
     NUM_EPOCHS: 3             # ST3D: 30
     LR: 0.0015
+
+# Ours: bands read off the labelling model's precision on the labelled source val split
+# (DATA_CONFIG's test split, never a thinned copy) instead of SCORE_THRESH / NEG_THRESH above:
+# SCORE_THRESH where POSITIVE_PRECISION of the detections above are right (BEV IoU >= MATCH_IOU
+# with a labelled box), NEG_THRESH where NEGATIVE_PRECISION are (docs/self_training.md).
+CALIBRATE_BANDS:
+    ENABLED: False
+    POSITIVE_PRECISION: 0.8
+    NEGATIVE_PRECISION: 0.4
+    MATCH_IOU: 0.5

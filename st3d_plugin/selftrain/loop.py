@@ -12,6 +12,7 @@ bank it was trained with.
 """
 from __future__ import annotations
 
+import json
 import logging
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,14 +23,15 @@ from easydict import EasyDict
 from st3d_plugin.config import REQUIRED, resolve_keys
 from st3d_plugin.data.loader import build_dataloader
 from st3d_plugin.engine.checkpoint import checkpoint_name
-from st3d_plugin.engine.distributed import DistContext, seed_everything
+from st3d_plugin.engine.distributed import DistContext, barrier, seed_everything
 from st3d_plugin.engine.evaluation import evaluate
 from st3d_plugin.engine.optimization import build_optimizer, build_scheduler
 from st3d_plugin.engine.pipeline import load_weights, resolve_batch_and_epochs, save_config
 from st3d_plugin.engine.trainer import Trainer
 from st3d_plugin.errors import InputError
-from st3d_plugin.fileio import PathLike
+from st3d_plugin.fileio import PathLike, atomic_write_text
 from st3d_plugin.models.build import build_detector
+from st3d_plugin.selftrain.calibration import calibrate_bands
 from st3d_plugin.selftrain.hooks import CurriculumHook, PseudoLabelHook, SourceMixHook
 from st3d_plugin.selftrain.memory_ensemble import ENSEMBLES
 from st3d_plugin.selftrain.pseudo_labels import update_epochs
@@ -99,6 +101,14 @@ SELF_TRAIN_KEYS: Dict[str, Any] = {
         },
     },
     "OPTIMIZATION": ({}, lambda v: isinstance(v, Mapping), "a mapping of OPTIMIZATION keys"),
+    # bands read off the labelling model's precision on the labelled source val split
+    # (selftrain/calibration.py); when enabled they replace SCORE_THRESH / NEG_THRESH
+    "CALIBRATE_BANDS": {
+        "ENABLED": (False, _bool, "a bool"),
+        "POSITIVE_PRECISION": (0.8, lambda v: _number(v) and 0 < v <= 1, "in (0, 1]"),
+        "NEGATIVE_PRECISION": (0.4, lambda v: _number(v) and 0 < v <= 1, "in (0, 1]"),
+        "MATCH_IOU": (0.5, lambda v: _number(v) and 0 < v <= 1, "in (0, 1]"),
+    },
 }
 
 
@@ -118,6 +128,50 @@ def resolve_self_train_config(block: Any) -> EasyDict:
         raise InputError(f"MEMORY_VOTING.IGNORE_THRESH={voting.IGNORE_THRESH} should be <= "
                          f"RM_THRESH={voting.RM_THRESH}")
     return st
+
+
+BANDS_NAME = "bands.json"  # the calibrated bands of a run, reused when it resumes
+
+
+def _stored_bands(path: Path, settings: Mapping[str, Any]) -> Optional[Dict[str, Any]]:
+    """The bands saved in ``path`` if they were calibrated with ``settings``."""
+    try:
+        stored = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    return stored if stored.get("settings") == dict(settings) else None
+
+
+def calibrated_bands(cfg: Mapping[str, Any], model: Any, calibration: Mapping[str, Any],
+                     path: Path, batch_size: int, workers: int, seed: int,
+                     context: DistContext, progress: bool,
+                     pretrained_ckpt: Optional[PathLike]) -> Dict[str, Any]:
+    """The bands of ``model`` calibrated on the source's labelled val split (``DATA_CONFIG``'s
+    test split), computed by the main process and saved in ``path``; a resumed run reuses them
+    unless they were calibrated with other settings or another starting checkpoint."""
+    if "DATA_CONFIG" not in cfg:
+        raise InputError("SELF_TRAIN.CALIBRATE_BANDS needs the source's DATA_CONFIG (its "
+                         "labelled val split)")
+    settings = {**{key: calibration[key] for key in ("POSITIVE_PRECISION",
+                                                     "NEGATIVE_PRECISION", "MATCH_IOU")},
+                "checkpoint": None if pretrained_ckpt is None else str(pretrained_ckpt)}
+    if context.is_main and _stored_bands(path, settings) is None:
+        source, loader, _ = build_dataloader(cfg["DATA_CONFIG"], list(cfg["CLASS_NAMES"]),
+                                             batch_size, training=False, workers=workers,
+                                             seed=seed)
+        bands = calibrate_bands(model, loader, source, list(cfg["CLASS_NAMES"]),
+                                calibration["POSITIVE_PRECISION"],
+                                calibration["NEGATIVE_PRECISION"], calibration["MATCH_IOU"],
+                                context.device, progress)
+        atomic_write_text(path, json.dumps({**bands, "settings": settings}, indent=2))
+        LOGGER.info("pseudo-label bands calibrated on %s (%s): SCORE_THRESH %s, NEG_THRESH %s",
+                    source.root, source.split, bands["SCORE_THRESH"], bands["NEG_THRESH"])
+    barrier()
+    bands = _stored_bands(path, settings)
+    if bands is None:
+        raise InputError(f"{path}: unreadable or stale calibrated bands; delete it to "
+                         "calibrate again")
+    return bands
 
 
 @dataclass(frozen=True)
@@ -148,9 +202,14 @@ def self_train(cfg: Mapping[str, Any], pretrained_ckpt: Optional[PathLike], outp
     model = build_detector(cfg["MODEL"], len(class_names), target.labelled).to(context.device)
     if pretrained_ckpt is not None:
         load_weights(model, pretrained_ckpt)
+    score_thresh, neg_thresh = list(st.SCORE_THRESH), list(st.NEG_THRESH)
+    if st.CALIBRATE_BANDS.ENABLED:
+        bands = calibrated_bands(cfg, model, st.CALIBRATE_BANDS, output_dir / BANDS_NAME,
+                                 per_process, workers, seed, context, progress, pretrained_ckpt)
+        score_thresh, neg_thresh = bands["SCORE_THRESH"], bands["NEG_THRESH"]
     ensemble = st.MEMORY_ENSEMBLE if st.MEMORY_ENSEMBLE.ENABLED else None
     hooks = [PseudoLabelHook(target.label, target.labelled, output_dir / "ps_label",
-                             st.SCORE_THRESH, st.NEG_THRESH,
+                             score_thresh, neg_thresh,
                              update_epochs(epochs, st.UPDATE_PSEUDO_LABEL,
                                            st.UPDATE_PSEUDO_LABEL_INTERVAL),
                              ensemble, st.INIT_PS, progress=progress and context.is_main)]
