@@ -13,9 +13,13 @@ Two measurements:
 into a temporary git worktree and run with that commit's own code on the same config file and
 data (rounds alternate between the two, so a drifting machine affects both alike), then prints
 the ratio. The config is read by each commit itself, so give one that both commits accept.
+``--against-config PATH`` gives the other commit its own config instead: a relative path is read
+in that commit's tree, so ``configs/st3d/source_only.yaml`` is the main job's source model as it
+was there (the ratio then compares the two main-job models, not only the code).
 
     python benchmarks/bench_train_step.py --profile
     python benchmarks/bench_train_step.py --against 71d6063 --rounds 3
+    python benchmarks/bench_train_step.py --against 71d6063 --against-config configs/st3d/source_only.yaml
 
 Prints one JSON object last (``--json`` prints only that).
 """
@@ -151,9 +155,10 @@ def profile(args: argparse.Namespace) -> Dict[str, float]:
     return out
 
 
-def _run_other(rev: str, args: argparse.Namespace, tree: Path) -> Dict[str, float]:
+def _run_other(rev: str, args: argparse.Namespace, tree: Path, config: Path
+               ) -> Dict[str, float]:
     command = [sys.executable, str(Path(__file__).resolve()), "--json", "--throughput-only",
-               "--config", str(Path(args.config).resolve()), "--data", str(args.data),
+               "--config", str(config), "--data", str(args.data.resolve()),
                "--steps", str(args.steps), "--warmup", str(args.warmup), "--batch-size",
                str(args.batch_size), "--workers", str(args.workers), "--threads",
                str(args.threads)] + (["--set", *args.set] if args.set else [])
@@ -173,10 +178,15 @@ def compare(args: argparse.Namespace) -> Dict[str, Any]:
     try:
         ours: List[float] = []
         theirs: List[float] = []
+        config = Path(args.config).resolve()
+        other = Path(args.against_config) if args.against_config else config
+        other = other if other.is_absolute() else tree / other
         for _ in range(args.rounds):
-            theirs.append(_run_other(args.against, args, tree)["frames_per_s"])
-            ours.append(_run_other("HEAD tree", args, REPO)["frames_per_s"])
-        return {"against": args.against, "frames_per_s": statistics.median(ours),
+            theirs.append(_run_other(args.against, args, tree, other)["frames_per_s"])
+            ours.append(_run_other("HEAD tree", args, REPO, config)["frames_per_s"])
+        return {"against": args.against, "against_config": str(other.relative_to(tree))
+                if other.is_relative_to(tree) else str(other),
+                "frames_per_s": statistics.median(ours),
                 "frames_per_s_against": statistics.median(theirs),
                 "ratio": statistics.median(ours) / statistics.median(theirs),
                 "rounds": {"this": ours, "against": theirs}}
@@ -202,6 +212,8 @@ def main() -> None:
     parser.add_argument("--profile", action="store_true", help="also the per-part profile")
     parser.add_argument("--against", default=None, metavar="REV",
                         help="also measure commit REV's throughput and print the ratio")
+    parser.add_argument("--against-config", default=None, metavar="PATH",
+                        help="the config --against runs (relative: in that commit's tree)")
     parser.add_argument("--rounds", type=int, default=3, help="alternating rounds (--against)")
     parser.add_argument("--throughput-only", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--json", action="store_true", help="print only the JSON object")
@@ -224,8 +236,9 @@ def main() -> None:
                 print(f"{name:38s} {value:8.1f} ms")
         if "compare" in report:
             c = report["compare"]
-            print(f"frames/s: this tree {c['frames_per_s']:.2f}, {c['against']} "
-                  f"{c['frames_per_s_against']:.2f}: ratio {c['ratio']:.2f}x")
+            print(f"frames/s: this tree {c['frames_per_s']:.2f} ({args.config}), "
+                  f"{c['against']} {c['frames_per_s_against']:.2f} ({c['against_config']}): "
+                  f"ratio {c['ratio']:.2f}x")
         else:
             t = report["throughput"]
             print(f"frames/s: {t['frames_per_s']:.2f} ({t['ms_per_step']:.0f} ms a step)")

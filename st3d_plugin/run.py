@@ -35,6 +35,7 @@ from pathlib import Path
 from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple
 
 import torch
+import yaml
 
 from st3d_plugin.config import apply_overrides, load_config, read_yaml_mapping
 from st3d_plugin.distill.progressive import (RunOptions, plan_from_config, resolve_ld_config,
@@ -187,11 +188,23 @@ def load_run_preset(name: str) -> RunPreset:
 
 
 def with_options(preset: RunPreset, settings: Optional[Sequence[str]] = None,
-                 seeds: Optional[int] = None,
-                 methods: Optional[Sequence[str]] = None) -> RunPreset:
-    """The preset with ``--setting``, ``--seeds N`` (its first N seeds, or 0..N-1) and
-    ``--methods`` applied; the outputs stay the preset's, so finished steps are shared."""
+                 seeds: Optional[int] = None, methods: Optional[Sequence[str]] = None,
+                 overrides: Optional[Sequence[str]] = None) -> RunPreset:
+    """The preset with ``--setting``, ``--seeds N`` (its first N seeds, or 0..N-1),
+    ``--methods`` and ``--set KEY VALUE ...`` (added to its SET; values read as YAML) applied;
+    the outputs stay the preset's, so finished steps are shared (a step made with other SET
+    values is refused, not overwritten)."""
     out = preset
+    if overrides:
+        if len(overrides) % 2:
+            raise InputError(f"--set takes KEY VALUE pairs, got an odd count: {list(overrides)}")
+        extra = {}
+        for key, text in zip(overrides[0::2], overrides[1::2]):
+            try:
+                extra[key] = yaml.safe_load(text)
+            except yaml.YAMLError as error:
+                raise InputError(f"--set {key} {text!r}: not a YAML value ({error})") from None
+        out = replace(out, overrides={**out.overrides, **extra})
     if methods:
         unknown = [m for m in methods if m not in METHODS]
         if unknown:

@@ -12,7 +12,8 @@ from engine_toys import CountingHook, ToyDataset, toy_loader
 from st3d_plugin.engine.checkpoint import load_checkpoint
 from st3d_plugin.engine.optimization import build_optimizer, build_scheduler
 from st3d_plugin.engine.precise_bn import PreciseBNHook, batchnorm_layers, recompute_batchnorm
-from st3d_plugin.engine.trainer import Trainer
+from st3d_plugin.engine.trainer import Trainer, loop_options
+from st3d_plugin.errors import InputError
 
 CFG = {"OPTIMIZER": "sgd", "LR": 0.05, "MOMENTUM": 0.9, "WEIGHT_DECAY": 0.0,
        "DECAY_STEP_LIST": [100], "LR_DECAY": 0.1, "LR_CLIP": 1e-7}
@@ -147,3 +148,12 @@ def _rank(rank: int, folder: str) -> None:
         torch.save((model.bn.running_mean, model.bn.running_var), Path(folder) / f"rank{rank}.pt")
     finally:
         dist.destroy_process_group()
+
+
+def test_the_config_key_sets_the_batches_or_turns_it_off():
+    assert loop_options({"GRAD_NORM_CLIP": 10}) == {"grad_norm_clip": 10,
+                                                     "precise_bn_batches": 32}
+    assert loop_options({"PRECISE_BN_BATCHES": 0})["precise_bn_batches"] == 0
+    for bad in (-1, 2.5, True, "8"):
+        with pytest.raises(InputError, match="PRECISE_BN_BATCHES"):
+            loop_options({"PRECISE_BN_BATCHES": bad})

@@ -48,6 +48,18 @@ def test_seed_and_setting_options():
         with_options(tiny, seeds=0)
 
 
+def test_set_option_adds_to_the_presets_overrides():
+    tiny = load_run_preset("tiny")
+    out = with_options(tiny, overrides=["OPTIMIZATION.PRECISE_BN_BATCHES", "0",
+                                        "SELF_TRAIN.SCORE_THRESH", "[0.5]"])
+    assert out.overrides == {**tiny.overrides, "OPTIMIZATION.PRECISE_BN_BATCHES": 0,
+                             "SELF_TRAIN.SCORE_THRESH": [0.5]}
+    with pytest.raises(InputError, match="KEY VALUE pairs"):
+        with_options(tiny, overrides=["OPTIMIZATION.LR"])
+    with pytest.raises(InputError, match="not a YAML value"):
+        with_options(tiny, overrides=["OPTIMIZATION.LR", "[0.1"])
+
+
 def test_subset_split_lists_the_first_frames_once(tmp_path):
     (tmp_path / "ImageSets").mkdir()
     (tmp_path / "ImageSets" / "train.txt").write_text("000000\n000001\n000002\n")

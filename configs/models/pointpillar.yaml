@@ -102,3 +102,4 @@ OPTIMIZATION:
     WARMUP_EPOCH: 1
 
     GRAD_NORM_CLIP: 10
+    PRECISE_BN_BATCHES: 32  # ours: BatchNorm statistics re-estimated after the last epoch (0: off)

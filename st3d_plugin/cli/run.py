@@ -36,7 +36,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         raise InputError(f"--workers={args.workers} should be >= 0 and --threads="
                          f"{args.threads} >= 1")
     torch.set_num_threads(args.threads)
-    preset = with_options(load_run_preset(args.preset), args.setting, args.seeds, args.methods)
+    preset = with_options(load_run_preset(args.preset), args.setting, args.seeds, args.methods,
+                          args.set)
     output = Path(args.output)
     for handler in setup_logging(output / preset.name / "log_run.txt", True).handlers:
         if not isinstance(handler, logging.FileHandler):
@@ -64,6 +65,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--methods", nargs="+", default=None, metavar="NAME",
                         help="only these rows: source_val direct st3d ld ld_st3d oracle (the "
                         "preset's outputs, so finished steps are reused)")
+    parser.add_argument("--set", nargs="+", default=None, metavar="KEY VALUE",
+                        help="config overrides for every step, after the preset's SET (a "
+                        "changed step needs another --output: stored steps are not overwritten)")
     parser.add_argument("--seeds", type=int, default=None, metavar="N",
                         help="number of seeds (default: the preset's)")
     parser.add_argument("--workers", type=int, default=2, help="data-loader worker processes "

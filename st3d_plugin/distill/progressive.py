@@ -40,7 +40,7 @@ from st3d_plugin.engine.distributed import DistContext, seed_everything
 from st3d_plugin.engine.evaluation import evaluate
 from st3d_plugin.engine.optimization import build_optimizer, build_scheduler
 from st3d_plugin.engine.pipeline import load_weights, save_config, train_detector
-from st3d_plugin.engine.trainer import Trainer
+from st3d_plugin.engine.trainer import Trainer, loop_options
 from st3d_plugin.errors import InputError
 from st3d_plugin.fileio import atomic_write_text
 from st3d_plugin.models.build import build_detector
@@ -209,7 +209,7 @@ def train_student(cfg: Mapping, ld: Mapping, stage_dir: Path, stage: Stage,
                 stage.name, len(paired), len(loader), epochs, teacher_ckpt, init_ckpt)
     trainer = Trainer(model, optimizer, scheduler, loader, epochs, ckpt_dir=stage_dir / "ckpt",
                       tensorboard_dir=stage_dir / "tensorboard", hooks=hooks,
-                      grad_norm_clip=optim_cfg.get("GRAD_NORM_CLIP"),
+                      **loop_options(optim_cfg),
                       max_ckpt_save_num=options.max_ckpt_save_num, context=context,
                       progress=options.progress)
     trainer.train()

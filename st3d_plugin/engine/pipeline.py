@@ -20,7 +20,7 @@ from st3d_plugin.engine.distributed import DistContext, seed_everything
 from st3d_plugin.engine.evaluation import evaluate
 from st3d_plugin.engine.hooks import HookBase
 from st3d_plugin.engine.optimization import build_optimizer, build_scheduler
-from st3d_plugin.engine.trainer import Trainer
+from st3d_plugin.engine.trainer import Trainer, loop_options
 from st3d_plugin.errors import InputError
 from st3d_plugin.fileio import PathLike, atomic_write_text
 from st3d_plugin.models.build import build_detector
@@ -96,7 +96,7 @@ def train_detector(cfg: Mapping[str, Any], output_dir: Path, context: DistContex
                 "output %s", len(dataset), len(loader), epochs, context.world_size, output_dir)
     trainer = Trainer(model, optimizer, scheduler, loader, epochs, ckpt_dir=output_dir / "ckpt",
                       tensorboard_dir=output_dir / "tensorboard", hooks=hooks,
-                      grad_norm_clip=optim_cfg.get("GRAD_NORM_CLIP"),
+                      **loop_options(optim_cfg),
                       max_ckpt_save_num=max_ckpt_save_num, context=context, progress=progress)
     trainer.train()
     return trainer

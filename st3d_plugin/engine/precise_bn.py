@@ -17,6 +17,8 @@ batches, as one process would have computed it.
 from __future__ import annotations
 
 import itertools
+import logging
+import time
 from typing import Any, Callable, Dict, Iterable, List
 
 import torch
@@ -24,6 +26,8 @@ import torch.distributed as dist
 from torch import nn
 
 from st3d_plugin.engine.hooks import HookBase
+
+LOGGER = logging.getLogger(__name__)
 
 DEFAULT_BATCHES = 32  # batches averaged by default (detectron2 uses 200 iterations on a GPU)
 
@@ -89,5 +93,8 @@ class PreciseBNHook(HookBase):
         trainer = self.trainer
         if trainer.epoch + 1 < trainer.total_epochs:
             return
+        start = time.perf_counter()
         self.batches_used = recompute_batchnorm(
             trainer.model, trainer.loader, trainer.forward_batch, self.num_batches)
+        LOGGER.info("BatchNorm statistics re-estimated on %d training batches in %.1f s",
+                    self.batches_used, time.perf_counter() - start)

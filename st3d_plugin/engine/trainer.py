@@ -6,16 +6,18 @@ Per iteration: schedule the lr, move the batch to the device, ``before_step`` ho
 After each epoch: a checkpoint ``checkpoint_epoch_N.pth`` (rank 0 only), keeping the newest
 ``max_ckpt_save_num``. After the last epoch, before its checkpoint, BatchNorm statistics are
 re-estimated on training batches (:mod:`st3d_plugin.engine.precise_bn`; ``precise_bn_batches=0``
-turns it off), so a short run's final model is consistent in eval mode. ``train`` first resumes from the newest readable checkpoint in
-``ckpt_dir``; since the checkpoint carries the optimiser, the schedule, hook states and every
-rank's random state, a killed and resumed run ends with the same weights as an uninterrupted one.
+turns it off; in configs ``OPTIMIZATION.PRECISE_BN_BATCHES``, read by :func:`loop_options`),
+so a short run's final model is consistent in eval mode. ``train`` first resumes from the newest
+readable checkpoint in ``ckpt_dir``; since the checkpoint carries the optimiser, the schedule,
+hook states and every rank's random state, a killed and resumed run ends with the same weights
+as an uninterrupted one.
 """
 from __future__ import annotations
 
 import logging
 import time
 from pathlib import Path
-from typing import Any, Dict, Iterable, List, Optional, Sequence
+from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence
 
 import torch
 from torch.nn.parallel import DistributedDataParallel
@@ -36,6 +38,16 @@ def batch_to_device(batch: Dict[str, Any], device: torch.device) -> Dict[str, An
     """Tensors of the batch dict onto ``device``; other entries (frame ids, records) as they are."""
     return {key: value.to(device, non_blocking=True) if isinstance(value, torch.Tensor) else value
             for key, value in batch.items()}
+
+
+def loop_options(optim_cfg: Mapping[str, Any]) -> Dict[str, Any]:
+    """The Trainer's keywords read from a config's OPTIMIZATION block: GRAD_NORM_CLIP and ours,
+    PRECISE_BN_BATCHES (the training batches the final BatchNorm statistics average; 0: off)."""
+    batches = optim_cfg.get("PRECISE_BN_BATCHES", DEFAULT_BATCHES)
+    if isinstance(batches, bool) or not isinstance(batches, int) or batches < 0:
+        raise InputError("OPTIMIZATION.PRECISE_BN_BATCHES should be an integer >= 0 (0: no "
+                         f"re-estimation), not {batches!r}")
+    return {"grad_norm_clip": optim_cfg.get("GRAD_NORM_CLIP"), "precise_bn_batches": batches}
 
 
 def hook_key(index: int, hook: HookBase) -> str:

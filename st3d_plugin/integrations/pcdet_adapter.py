@@ -58,7 +58,7 @@ from st3d_plugin.engine.checkpoint import load_checkpoint, load_model_state, sav
 from st3d_plugin.engine.distributed import DistContext
 from st3d_plugin.engine.optimization import build_optimizer, build_scheduler
 from st3d_plugin.engine.pipeline import load_weights
-from st3d_plugin.engine.trainer import Trainer
+from st3d_plugin.engine.trainer import Trainer, loop_options
 from st3d_plugin.errors import InputError
 from st3d_plugin.fileio import atomic_write_text
 from st3d_plugin.ops.box_np import points_in_boxes_np
@@ -405,7 +405,7 @@ def _train(detector: nn.Module, dataset: Dataset, collate: Callable, epochs: int
     scheduler = build_scheduler(optimizer, len(loader), epochs, settings.optim_cfg)
     trainer = Trainer(model, optimizer, scheduler, loader, epochs, ckpt_dir=stage_dir / "ckpt",
                       tensorboard_dir=stage_dir / "tensorboard", hooks=hooks,
-                      grad_norm_clip=settings.optim_cfg.get("GRAD_NORM_CLIP"),
+                      **loop_options(settings.optim_cfg),
                       context=settings.context, progress=settings.progress)
     trainer.train()
     return trainer

@@ -27,7 +27,7 @@ from st3d_plugin.engine.distributed import DistContext, barrier, seed_everything
 from st3d_plugin.engine.evaluation import evaluate
 from st3d_plugin.engine.optimization import build_optimizer, build_scheduler
 from st3d_plugin.engine.pipeline import load_weights, resolve_batch_and_epochs, save_config
-from st3d_plugin.engine.trainer import Trainer
+from st3d_plugin.engine.trainer import Trainer, loop_options
 from st3d_plugin.errors import InputError
 from st3d_plugin.fileio import PathLike, atomic_write_text
 from st3d_plugin.models.build import build_detector
@@ -231,7 +231,7 @@ def self_train(cfg: Mapping[str, Any], pretrained_ckpt: Optional[PathLike], outp
                 output_dir)
     trainer = Trainer(model, optimizer, scheduler, target.train, epochs,
                       ckpt_dir=output_dir / "ckpt", tensorboard_dir=output_dir / "tensorboard",
-                      hooks=hooks, grad_norm_clip=optim_cfg.get("GRAD_NORM_CLIP"),
+                      hooks=hooks, **loop_options(optim_cfg),
                       max_ckpt_save_num=max_ckpt_save_num, context=context, progress=progress,
                       model_loss_weight=st.TAR.LOSS_WEIGHT)
     trainer.train()
