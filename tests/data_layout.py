@@ -23,7 +23,7 @@ def frame_points(rng: np.random.Generator, box: np.ndarray = CAR) -> np.ndarray:
     cos, sin = np.cos(box[6]), np.sin(box[6])
     inside = np.column_stack([local[:, 0] * cos - local[:, 1] * sin + box[0],
                               local[:, 0] * sin + local[:, 1] * cos + box[1], local[:, 2] + box[2]])
-    ahead = np.column_stack([rng.uniform(20, 60, 500), rng.uniform(-10, 10, 500),
+    ahead = np.column_stack([rng.uniform(20, 50, 500), rng.uniform(-10, 10, 500),
                              rng.uniform(-2.5, 0.5, 500)])
     behind = np.column_stack([rng.uniform(-30, -5, 200), rng.uniform(-10, 10, 200),
                               rng.uniform(-2, 0, 200)])

@@ -45,7 +45,7 @@ def source_rows(sample_points: np.ndarray, raw: np.ndarray) -> np.ndarray:
 def test_sample_keys_boxes_and_fov(layout):
     dataset = KittiDataset(sim_cfg(augment=False), CLASSES, training=False, root_path=layout)
     assert len(dataset) == 4 and dataset.split == "val"
-    assert dataset.grid_size.tolist() == [200, 200, 1] and dataset.num_point_features == 4
+    assert dataset.grid_size.tolist() == [160, 160, 1] and dataset.num_point_features == 4
     sample = dataset[0]
     raw = dataset.get_lidar("000000")
     assert sample["frame_id"] == "000000" and sample["use_lead_xyz"]

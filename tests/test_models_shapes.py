@@ -109,8 +109,8 @@ def test_state_dict_round_trip_gives_identical_outputs(batch, tmp_path):
 
 def test_shipped_configs_build():
     root = CONFIG.parent
-    for name, grid, anchors in [("pointpillar.yaml", (200, 200, 1), 100 * 100 * 2),
-                                ("pointpillar_iou.yaml", (200, 200, 1), 100 * 100 * 2),
+    for name, grid, anchors in [("pointpillar.yaml", (160, 160, 1), 80 * 80 * 2),
+                                ("pointpillar_iou.yaml", (160, 160, 1), 80 * 80 * 2),
                                 ("pointpillar_kitti_paper.yaml", (432, 496, 1), 216 * 248 * 6)]:
         cfg = load_config(root / name)
         pc_range = np.array(cfg.DATA_CONFIG.POINT_CLOUD_RANGE, float)

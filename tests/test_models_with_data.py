@@ -21,8 +21,8 @@ def test_default_model_trains_on_collated_sim_frames(tmp_path):
     model = build_detector(cfg.MODEL, len(cfg.CLASS_NAMES), dataset)
     batch = next(iter(loader))
     out = model(batch)
-    assert out["spatial_features_2d"].shape == (2, 192, 100, 100)
-    assert out["batch_cls_preds"].shape == (2, 100 * 100 * 2, 1)
+    assert out["spatial_features_2d"].shape == (2, 192, 80, 80)
+    assert out["batch_cls_preds"].shape == (2, 80 * 80 * 2, 1)
     losses = model.losses(out)
     assert set(losses) == {"loss_cls", "loss_box", "loss_dir"}
     assert losses["loss_box"] > 0  # the simulated cars gave positive anchors
@@ -31,5 +31,5 @@ def test_default_model_trains_on_collated_sim_frames(tmp_path):
     with torch.no_grad():
         out = model(batch)
         preds = model.post_process(out)
-    assert out["batch_box_preds"].shape == (2, 100 * 100 * 2, 7)
+    assert out["batch_box_preds"].shape == (2, 80 * 80 * 2, 7)
     assert len(preds) == 2 and all(p["pred_boxes"].shape[1] == 7 for p in preds)

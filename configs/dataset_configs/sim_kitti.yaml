@@ -1,10 +1,14 @@
-# The simulator's KITTI-layout output (the default, CPU-sized setting): a 64 m x 64 m range in
-# front of the car and 0.32 m pillars, a 200 x 200 BEV grid. Everything else as real KITTI.
+# The simulator's KITTI-layout output (the default, CPU-sized setting): a 51.2 m x 51.2 m range
+# in front of the car and 0.32 m pillars, a 160 x 160 BEV grid. Everything else as real KITTI.
+# The range holds 98 % of the moderate val cars of the kitti_like preset (beyond 51 m few cars
+# keep the 40 px image height and the points that make them moderate); against 64 m x 64 m it
+# costs 36 % fewer cells a step and gave a better detector for the same frames seen
+# (docs/training.md, "Sizing the main job's detector").
 _BASE_CONFIG_: kitti_dataset.yaml
 
 DATA_PATH: data/sim/kitti_like/default/source  # st3d_plugin.sim.presets: CACHE/NAME/SIZE/DOMAIN
 
-POINT_CLOUD_RANGE: [0, -32, -3, 64, 32, 1]
+POINT_CLOUD_RANGE: [0, -25.6, -3, 51.2, 25.6, 1]
 
 DATA_PROCESSOR:
     - NAME: mask_points_and_boxes_outside_range

@@ -1,6 +1,6 @@
 # PointPillars sized for the simulator on 2 CPU cores: Car only, the sim range
-# [0, -32, -3, 64, 32, 1] with 0.32 m pillars (200 x 200 grid, from dataset_configs/sim_kitti.yaml),
-# a thin VFE and backbone, stride-2 output (100 x 100 x 2 anchors). Full-size KITTI settings:
+# [0, -25.6, -3, 51.2, 25.6, 1] with 0.32 m pillars (160 x 160 grid, from
+# dataset_configs/sim_kitti.yaml), a thin VFE and backbone, stride-2 output (80 x 80 x 2 anchors). Full-size KITTI settings:
 # pointpillar_kitti_paper.yaml.
 CLASS_NAMES: ['Car']
 
@@ -48,8 +48,8 @@ MODEL:
                 'anchor_bottom_heights': [-1.78],
                 'align_center': False,
                 'feature_map_stride': 2,
-                'matched_threshold': 0.6,
-                'unmatched_threshold': 0.45
+                'matched_threshold': 0.5,     # OpenPCDet's 0.6 / 0.45 is for a 0.32 m output
+                'unmatched_threshold': 0.35   # stride; at 0.64 m this gives 1.8x the positives
             }
         ]
 

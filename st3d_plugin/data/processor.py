@@ -63,8 +63,11 @@ class PointFeatureEncoder:
 
 def points_in_range(points: np.ndarray, point_cloud_range: np.ndarray) -> np.ndarray:
     """Half-open [min, max) on x, y and z, so every kept point falls in a voxel of the grid."""
-    low, high = point_cloud_range[:3], point_cloud_range[3:]
-    return ((points[:, :3] >= low) & (points[:, :3] < high)).all(axis=1)
+    inside = np.ones(len(points), bool)
+    for axis in range(3):  # column by column, as in points_to_voxels
+        inside &= (points[:, axis] >= point_cloud_range[axis]) \
+            & (points[:, axis] < point_cloud_range[axis + 3])
+    return inside
 
 
 def boxes_in_range(boxes: np.ndarray, point_cloud_range: np.ndarray) -> np.ndarray:
@@ -87,28 +90,39 @@ def points_to_voxels(points: np.ndarray, voxel_size: np.ndarray, point_cloud_ran
     [z, y, x] int32 and point counts (V,) int32. Points outside the range are ignored.
     """
     grid = np.round((point_cloud_range[3:] - point_cloud_range[:3]) / voxel_size).astype(np.int64)
-    cells = np.floor((points[:, :3] - point_cloud_range[:3]) / voxel_size).astype(np.int64)
-    valid = ((cells >= 0) & (cells < grid)).all(axis=1)
-    points, cells = points[valid], cells[valid]
+    # column by column: numpy broadcasting over a length-3 last axis is several times slower
+    cells = np.empty((len(points), 3), np.int64)
+    valid = np.ones(len(points), bool)
+    for axis in range(3):
+        column = np.floor((points[:, axis] - point_cloud_range[axis]) / voxel_size[axis])
+        cells[:, axis] = column
+        valid &= (column >= 0) & (column < grid[axis])
+    if not valid.all():
+        points, cells = points[valid], cells[valid]
     channels = points.shape[1]
     if len(points) == 0:
         return (np.zeros((0, max_points_per_voxel, channels), np.float32),
                 np.zeros((0, 3), np.int32), np.zeros(0, np.int32))
     linear = (cells[:, 2] * grid[1] + cells[:, 1]) * grid[0] + cells[:, 0]
-    _, first, inverse = np.unique(linear, return_index=True, return_inverse=True)
-    inverse = inverse.ravel()
-    rank_of_voxel = np.empty(len(first), np.int64)
-    rank_of_voxel[np.argsort(first, kind="stable")] = np.arange(len(first))
-    voxel_of_point = rank_of_voxel[inverse]  # voxel id by order of first appearance
-    order = np.argsort(voxel_of_point, kind="stable")
-    counts = np.bincount(voxel_of_point, minlength=len(first))
-    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    slot = np.empty(len(points), np.int64)
-    slot[order] = np.arange(len(points)) - starts[voxel_of_point[order]]
+    # one stable sort groups the points by cell and keeps input order within a cell
+    order = np.argsort(linear, kind="stable")
+    sorted_cells = linear[order]
+    opens = np.empty(len(order), bool)
+    opens[0], opens[1:] = True, sorted_cells[1:] != sorted_cells[:-1]
+    group_start = np.flatnonzero(opens)
+    group_of_sorted = np.cumsum(opens) - 1
+    first = order[group_start]  # each cell's first point in input order
+    rank_of_group = np.empty(len(first), np.int64)
+    rank_of_group[np.argsort(first)] = np.arange(len(first))
+    voxel_of_sorted = rank_of_group[group_of_sorted]  # voxel id by order of first appearance
+    slot = np.arange(len(order)) - group_start[group_of_sorted]
+    counts = np.empty(len(first), np.int64)
+    counts[rank_of_group] = np.diff(np.append(group_start, len(order)))
     num_voxels = min(len(first), max_voxels)
-    keep = (slot < max_points_per_voxel) & (voxel_of_point < num_voxels)
-    voxels = np.zeros((num_voxels, max_points_per_voxel, channels), np.float32)
-    voxels[voxel_of_point[keep], slot[keep]] = points[keep]
+    keep = (slot < max_points_per_voxel) & (voxel_of_sorted < num_voxels)
+    voxels = np.zeros((num_voxels * max_points_per_voxel, channels), np.float32)
+    voxels[voxel_of_sorted[keep] * max_points_per_voxel + slot[keep]] = points[order[keep]]
+    voxels = voxels.reshape(num_voxels, max_points_per_voxel, channels)
     first_points = np.sort(first)[:num_voxels]
     coords = cells[first_points][:, ::-1].astype(np.int32)
     num_points = np.minimum(counts[:num_voxels], max_points_per_voxel).astype(np.int32)

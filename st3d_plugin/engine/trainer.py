@@ -10,7 +10,7 @@ turns it off; in configs ``OPTIMIZATION.PRECISE_BN_BATCHES``, read by :func:`loo
 so a short run's final model is consistent in eval mode. ``train`` first resumes from the newest
 readable checkpoint in ``ckpt_dir``; since the checkpoint carries the optimiser, the schedule,
 hook states and every rank's random state, a killed and resumed run ends with the same weights
-as an uninterrupted one.
+as an uninterrupted one. On the CPU the process flushes denormal floats to zero (faster steps).
 """
 from __future__ import annotations
 
@@ -85,6 +85,10 @@ class Trainer:
         self.last_losses: Dict[str, float] = {}
         self.epoch_means: Dict[str, float] = {}  # mean of each logged term over the last epoch
         self.resumed_from_epoch: Optional[int] = None
+        if context.device.type == "cpu":
+            # denormal floats (tiny gradients, BatchNorm terms) cost the CPU tens of cycles
+            # each; flushed to zero a step is 8-14 % faster (docs/training.md, Throughput)
+            torch.set_flush_denormal(True)
 
     # -- state -------------------------------------------------------------------------------
     def state_dict(self) -> Dict[str, Any]:

@@ -210,11 +210,17 @@ def observation_angle(boxes: np.ndarray, rotation_y: np.ndarray) -> np.ndarray:
 def fov_mask(points: np.ndarray, calib: Calibration, image_shape: Sequence[int]) -> np.ndarray:
     """Points in front of the camera that project inside the image (height, width), as KITTI
     training keeps."""
-    pixels, depth = calib.rect_to_image(calib.lidar_to_rect(points[:, :3]))
+    # LiDAR -> image in one affine map, applied column by column (a scan has 100k+ points)
+    rect = np.vstack([calib.R0_rect @ calib.Tr_velo_to_cam, [0.0, 0.0, 0.0, 1.0]])
+    lidar_to_image = calib.P2 @ rect  # (3, 4)
+    u, v, depth = (lidar_to_image[row, 3] + lidar_to_image[row, 0] * points[:, 0]
+                   + lidar_to_image[row, 1] * points[:, 1] + lidar_to_image[row, 2] * points[:, 2]
+                   for row in range(3))
     height, width = image_shape
-    with np.errstate(invalid="ignore"):
-        return ((depth > 0) & (pixels[:, 0] >= 0) & (pixels[:, 0] < width)
-                & (pixels[:, 1] >= 0) & (pixels[:, 1] < height))
+    inside = depth > 0
+    # u / depth in [0, width) and v / depth in [0, height), without dividing
+    inside &= (u >= 0) & (u < width * depth) & (v >= 0) & (v < height * depth)
+    return inside
 
 
 def boxes_to_image(boxes: np.ndarray, calib: Calibration, image_shape: Sequence[int]) -> np.ndarray:
