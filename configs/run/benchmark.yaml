@@ -1,9 +1,8 @@
 # `st3d-ld run --preset benchmark`: the ladder of the paper's Tables 1-3 on the simulator, at the
-# main job's CPU-sized schedule (configs/run/default.yaml: the small presets, 5 source epochs,
-# one epoch per LD stage, two self-training epochs), except that self-training sees every
-# unlabelled target train frame (300), as ST3D does, not the main job's first 80: on 80,
-# self-training pulled LD's student down on every setting (docs/main_job.md). A seed takes
-# about 2 h on 2 free cores. Targets: the KITTI-like source thinned to 32, 32*, 16 and 16*
+# main job's CPU-sized schedule (configs/run/default.yaml: the small presets, 20 source epochs,
+# two epochs per LD stage, two self-training epochs over every unlabelled target train frame,
+# calibrated pseudo-label bands). Estimated from the main job's step times: about 1.5 h a
+# seed on 2 free cores. Targets: the KITTI-like source thinned to 32, 32*, 16 and 16*
 # (one source model shared by the four), and the cross-sensor pair Waymo-like 64 ->
 # nuScenes-like 32. Rows: the source model on its own val, direct transfer, ST3D, LD, LD + ST3D
 # and the oracle (trained with target labels), over three seeds. Writes docs/benchmark.md and
@@ -15,13 +14,13 @@ SETTINGS: [kitti_32, kitti_32s, kitti_16, kitti_16s, cross]
 METHODS: [source_val, direct, st3d, ld, ld_st3d, oracle]
 SEEDS: [0, 1, 2]
 FRAMES: {SOURCE_TRAIN: null, TARGET_TRAIN: null, VAL: null}   # null: every frame of the split
-EPOCHS: {SOURCE: 5, LD_STAGE: 1, SELF_TRAIN: 2, ORACLE: 5}
+EPOCHS: {SOURCE: 20, LD_STAGE: 2, SELF_TRAIN: 2, ORACLE: 20}
 BATCH_SIZE: 4
 SET:                                             # as configs/run/default.yaml
   LIDAR_DISTILL.DISTILL.NMS_PRE_MAXSIZE: 1024
   LIDAR_DISTILL.DISTILL.NMS_POST_MAXSIZE: 128
 STEP_SET:                                        # as configs/run/default.yaml, which says why
   ld: {OPTIMIZATION.LR: 0.001}
-  st3d: {SELF_TRAIN.SCORE_THRESH: [0.4], SELF_TRAIN.NEG_THRESH: [0.2]}
-  ld_st3d: {SELF_TRAIN.SCORE_THRESH: [0.4], SELF_TRAIN.NEG_THRESH: [0.2]}
-COST: {TRAIN: 0.30, DISTILL: 0.52, INFER: 0.13}
+  st3d: {SELF_TRAIN.CALIBRATE_BANDS.ENABLED: True}
+  ld_st3d: {SELF_TRAIN.CALIBRATE_BANDS.ENABLED: True}
+COST: {TRAIN: 0.08, DISTILL: 0.15, INFER: 0.05}

@@ -1,10 +1,10 @@
 # `st3d-ld run --preset benchmark_long`: configs/run/benchmark.yaml's ladder at a longer schedule
-# (the default presets, 400 source frames x 10 epochs), for a GPU; never run to the end here.
+# (the default presets, 400 source frames x 30 epochs), for a GPU; never run to the end here.
 # Targets: the KITTI-like source thinned to 32, 32*, 16 and 16* (one source model shared by the
 # four), and the cross-sensor pair Waymo-like 64 -> nuScenes-like 32. Rows: the source model on
 # its own val, direct transfer, ST3D, LD, LD + ST3D and the oracle (trained with target labels),
 # over three seeds. Writes docs/benchmark_long.md and docs/img/benchmark_long_<setting>.png. Cost on 2 free
-# CPU cores from the COST rates below: about 4-5 h per seed (a GPU is far faster); steps resume,
+# CPU cores from the COST rates below: about 3-4 h per seed (a GPU is far faster); steps resume,
 # so it can run in pieces (--setting NAME, --seeds N).
 DESCRIPTION: the LiDAR Distillation ladder on the simulator (the longer schedule)
 SIM_SIZE: default
@@ -12,15 +12,13 @@ SETTINGS: [kitti_32, kitti_32s, kitti_16, kitti_16s, cross]
 METHODS: [source_val, direct, st3d, ld, ld_st3d, oracle]
 SEEDS: [0, 1, 2]
 FRAMES: {SOURCE_TRAIN: 400, TARGET_TRAIN: 200, VAL: 200}
-EPOCHS: {SOURCE: 10, LD_STAGE: 2, SELF_TRAIN: 2, ORACLE: 10}
+EPOCHS: {SOURCE: 30, LD_STAGE: 3, SELF_TRAIN: 4, ORACLE: 30}
 BATCH_SIZE: 4
 SET:
   LIDAR_DISTILL.DISTILL.NMS_PRE_MAXSIZE: 1024     # as configs/run/default.yaml
   LIDAR_DISTILL.DISTILL.NMS_POST_MAXSIZE: 128
-  # an 8-epoch model of the 0.32 m grid put 93 % hits in 0.5-0.6 (a 5-epoch one: 81 % in
-  # 0.4-0.5): check with benchmarks/bench_score_calibration.py on the direct rows
-  SELF_TRAIN.SCORE_THRESH: [0.5]
-  SELF_TRAIN.NEG_THRESH: [0.25]
-STEP_SET:
-  ld: {OPTIMIZATION.LR: 0.001}                   # as configs/run/default.yaml
-COST: {TRAIN: 0.30, DISTILL: 0.52, INFER: 0.13}
+STEP_SET:                                        # as configs/run/default.yaml
+  ld: {OPTIMIZATION.LR: 0.001}
+  st3d: {SELF_TRAIN.CALIBRATE_BANDS.ENABLED: True}
+  ld_st3d: {SELF_TRAIN.CALIBRATE_BANDS.ENABLED: True}
+COST: {TRAIN: 0.08, DISTILL: 0.15, INFER: 0.05}

@@ -57,8 +57,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                                    "LD + ST3D in one table (resumes)", description=__doc__,
                                    formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--preset", default="default",
-                        help="run preset in configs/run/: default (64 -> 16*, about 20 min on "
-                        "2 cores), tiny (tests), benchmark (the full ladder, about 2 h a seed), "
+                        help="run preset in configs/run/: default (64 -> 16*, about 17 min on "
+                        "2 cores), tiny (tests), benchmark (the full ladder, about 1.5 h a seed), "
                         "benchmark_long (the ladder at a longer schedule, for a GPU)")
     parser.add_argument("--setting", nargs="+", default=None, metavar="NAME",
                         help="only these settings: kitti_32 kitti_32s kitti_16 kitti_16s cross")
