@@ -102,11 +102,16 @@ def _parse_value(text: str, current: Any, key: str) -> Any:
     return value
 
 
-def apply_overrides(cfg: EasyDict, pairs: Sequence[str]) -> EasyDict:
-    """Apply ``--set KEY VALUE [KEY VALUE ...]``; keys are dotted (``OPTIMIZATION.LR``)."""
+def override_pairs(pairs: Sequence[str]) -> list[tuple[str, str]]:
+    """``--set KEY VALUE [KEY VALUE ...]`` as (key, text) pairs; an odd count is an InputError."""
     if len(pairs) % 2:
         raise InputError(f"--set takes KEY VALUE pairs, got an odd count: {list(pairs)}")
-    for key, text in zip(pairs[0::2], pairs[1::2]):
+    return list(zip(pairs[0::2], pairs[1::2]))
+
+
+def apply_overrides(cfg: EasyDict, pairs: Sequence[str]) -> EasyDict:
+    """Apply ``--set KEY VALUE [KEY VALUE ...]``; keys are dotted (``OPTIMIZATION.LR``)."""
+    for key, text in override_pairs(pairs):
         node = cfg
         parts = key.split(".")
         for depth, part in enumerate(parts):

@@ -37,7 +37,7 @@ from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple
 import torch
 import yaml
 
-from st3d_plugin.config import apply_overrides, load_config, read_yaml_mapping
+from st3d_plugin.config import apply_overrides, load_config, override_pairs, read_yaml_mapping
 from st3d_plugin.distill.progressive import (RunOptions, plan_from_config, resolve_ld_config,
                                              run_progressive)
 from st3d_plugin.engine.checkpoint import checkpoint_name
@@ -196,10 +196,8 @@ def with_options(preset: RunPreset, settings: Optional[Sequence[str]] = None,
     values is refused, not overwritten)."""
     out = preset
     if overrides:
-        if len(overrides) % 2:
-            raise InputError(f"--set takes KEY VALUE pairs, got an odd count: {list(overrides)}")
         extra = {}
-        for key, text in zip(overrides[0::2], overrides[1::2]):
+        for key, text in override_pairs(overrides):
             try:
                 extra[key] = yaml.safe_load(text)
             except yaml.YAMLError as error:

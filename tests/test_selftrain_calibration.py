@@ -15,7 +15,7 @@ from st3d_plugin.formats.kitti import boxes_camera_to_lidar
 from st3d_plugin.selftrain import loop
 from st3d_plugin.selftrain.calibration import calibrate_bands, lowest_score_with_precision
 from st3d_plugin.selftrain.pseudo_labels import PseudoLabelBank
-from test_selftrain_loop import CONFIGS, workdir  # noqa: F401 (fixture)
+from test_selftrain_loop import CONFIGS, tiny_st3d_command, workdir  # noqa: F401 (fixture)
 
 
 def test_lowest_score_with_precision():
@@ -85,17 +85,9 @@ def test_self_training_takes_the_calibrated_bands(workdir, monkeypatch):
 
     monkeypatch.setattr(loop, "calibrate_bands", fixed_bands)
     monkeypatch.chdir(workdir)
-    data, small = "data/sim/kitti_like/tiny/source", "[0, -20.48, -3, 40.96, 20.48, 1]"
-    command = ["train", "--cfg_file", str(CONFIGS / "st3d.yaml"), "--batch_size", "2",
-               "--workers", "0", "--epochs", "1", "--extra_tag", "bands", "--set",
-               "DATA_CONFIG.DATA_PATH", data, "DATA_CONFIG_TAR.DATA_PATH", data,
-               "DATA_CONFIG.POINT_CLOUD_RANGE", small, "DATA_CONFIG_TAR.POINT_CLOUD_RANGE", small,
-               "MODEL.POST_PROCESSING.SCORE_THRESH", "0.0",
-               "MODEL.POST_PROCESSING.NMS_CONFIG.NMS_PRE_MAXSIZE", "64",
-               "MODEL.POST_PROCESSING.NMS_CONFIG.NMS_POST_MAXSIZE", "8",
-               "SELF_TRAIN.SCORE_THRESH", "[0.9]", "SELF_TRAIN.NEG_THRESH", "[0.9]",
-               "SELF_TRAIN.CALIBRATE_BANDS.ENABLED", "true",
-               "SELF_TRAIN.OPTIMIZATION.NUM_EPOCHS", "1"]
+    command = tiny_st3d_command(
+        "bands", "SELF_TRAIN.SCORE_THRESH", "[0.9]", "SELF_TRAIN.NEG_THRESH", "[0.9]",
+        "SELF_TRAIN.CALIBRATE_BANDS.ENABLED", "true", "SELF_TRAIN.OPTIMIZATION.NUM_EPOCHS", "1")
     assert main(command) == 0
     assert calls == [("val", (0.8, 0.4, 0.5))]  # the source's labelled val split
     st = workdir / "output" / "st3d" / "bands" / "self_train"

@@ -56,19 +56,27 @@ def workdir(tmp_path_factory, tiny_sim_data) -> Path:
     return link_sim_data(tmp_path_factory.mktemp("st3d"), tiny_sim_data)
 
 
+TINY_DATA = "data/sim/kitti_like/tiny/source"  # relative to `workdir`
+
+
+def tiny_st3d_command(tag: str, *overrides: str) -> list:
+    """`st3d-ld train` of configs/st3d/st3d.yaml on the tiny preset (run from `workdir`): one
+    source epoch on a small range, then self-training with the given `--set` overrides."""
+    data, small = TINY_DATA, "[0, -20.48, -3, 40.96, 20.48, 1]"
+    return ["train", "--cfg_file", str(CONFIGS / "st3d.yaml"), "--batch_size", "2",
+            "--workers", "0", "--epochs", "1", "--extra_tag", tag, "--set",
+            "DATA_CONFIG.DATA_PATH", data, "DATA_CONFIG_TAR.DATA_PATH", data,
+            "DATA_CONFIG.POINT_CLOUD_RANGE", small, "DATA_CONFIG_TAR.POINT_CLOUD_RANGE", small,
+            "MODEL.POST_PROCESSING.SCORE_THRESH", "0.0",  # an untrained model scores low
+            "MODEL.POST_PROCESSING.NMS_CONFIG.NMS_PRE_MAXSIZE", "64",
+            "MODEL.POST_PROCESSING.NMS_CONFIG.NMS_POST_MAXSIZE", "8", *overrides]
+
+
 def test_st3d_end_to_end_on_the_tiny_preset_and_resume(workdir, monkeypatch, capsys):
     monkeypatch.chdir(workdir)
-    data, small = "data/sim/kitti_like/tiny/source", "[0, -20.48, -3, 40.96, 20.48, 1]"
-    command = ["train", "--cfg_file", str(CONFIGS / "st3d.yaml"), "--batch_size", "2",
-               "--workers", "0", "--epochs", "1", "--extra_tag", "tiny", "--set",
-               "DATA_CONFIG.DATA_PATH", data, "DATA_CONFIG_TAR.DATA_PATH", data,
-               "DATA_CONFIG.POINT_CLOUD_RANGE", small, "DATA_CONFIG_TAR.POINT_CLOUD_RANGE", small,
-               "MODEL.POST_PROCESSING.SCORE_THRESH", "0.0",  # an untrained model scores low
-               "MODEL.POST_PROCESSING.NMS_CONFIG.NMS_PRE_MAXSIZE", "64",
-               "MODEL.POST_PROCESSING.NMS_CONFIG.NMS_POST_MAXSIZE", "8",
-               "SELF_TRAIN.SCORE_THRESH", "[0.05]", "SELF_TRAIN.NEG_THRESH", "[0.01]",
-               "SELF_TRAIN.UPDATE_PSEUDO_LABEL_INTERVAL", "1",
-               "SELF_TRAIN.OPTIMIZATION.NUM_EPOCHS", "2"]
+    command = tiny_st3d_command(
+        "tiny", "SELF_TRAIN.SCORE_THRESH", "[0.05]", "SELF_TRAIN.NEG_THRESH", "[0.01]",
+        "SELF_TRAIN.UPDATE_PSEUDO_LABEL_INTERVAL", "1", "SELF_TRAIN.OPTIMIZATION.NUM_EPOCHS", "2")
     assert main(command) == 0
     out = workdir / "output" / "st3d" / "tiny"
     assert (out / "ckpt" / "checkpoint_epoch_1.pth").is_file()  # the source pretraining
@@ -78,7 +86,7 @@ def test_st3d_end_to_end_on_the_tiny_preset_and_resume(workdir, monkeypatch, cap
     banks = sorted(p.name for p in (st / "ps_label").iterdir())
     assert banks == ["ps_label_e0.npz", "ps_label_e1.npz"]  # updates at 0 and 1
     bank = PseudoLabelBank.load(st / "ps_label" / "ps_label_e1.npz")
-    train_ids = (workdir / data / "ImageSets" / "train.txt").read_text().split()
+    train_ids = (workdir / TINY_DATA / "ImageSets" / "train.txt").read_text().split()
     assert sorted(bank.frames) == train_ids
     results = json.loads((st / "eval" / "checkpoint_epoch_2" / "result.json").read_text())
     assert set(results) == {"Car"}

@@ -8,7 +8,7 @@ SIMULATION:  # ray-cast model for st3d-ld simulate (st3d_plugin/sim/lidar.py)
   AZIMUTH_STEPS: 2083          # 0.173 deg at 10 Hz
   # HDL-64E: two blocks of 32 lasers, lowest first. Elevations and the linear vertical origin
   # offsets are least-squares fits of z/d = tan(theta_k) + h_k/d per ring on the real KITTI
-  # sweeps in /work/shared/realdata (residual about 0.003 degrees; docs/simulator.md).
+  # sweeps in ../shared/realdata (residual about 0.003 degrees; docs/simulator.md).
   ELEVATION_BLOCKS:
     - LASERS: 32
       ELEVATION_DEG: [-25.0, -24.5, -23.97, -23.33, -22.86, -22.44, -21.93, -21.32, -20.79, -20.22, -19.74, -19.32, -18.8, -18.32, -17.73, -17.19, -16.55, -16.18, -15.66, -15.19, -14.6, -14.05, -13.49, -13.04, -12.56, -12.12, -11.6, -10.96, -10.47, -10.06, -9.57, -9.03]

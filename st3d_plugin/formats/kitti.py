@@ -17,7 +17,7 @@ import numpy as np
 
 from st3d_plugin.errors import InputError
 from st3d_plugin.fileio import atomic_write_text
-from st3d_plugin.ops.box_np import boxes_to_corners_np
+from st3d_plugin.ops.box_np import boxes_to_corners_np, limit_period
 
 PathLike = Union[str, os.PathLike]
 Annotations = Dict[str, np.ndarray]
@@ -186,7 +186,7 @@ def boxes_camera_to_lidar(location: np.ndarray, dimensions_lhw: np.ndarray,
 
 def wrap_angle(angle: np.ndarray) -> np.ndarray:
     """Angles in [-pi, pi), the range of KITTI's rotation_y and alpha."""
-    return (np.asarray(angle) + np.pi) % (2 * np.pi) - np.pi
+    return limit_period(np.asarray(angle))
 
 
 def boxes_lidar_to_camera(boxes: np.ndarray, calib: Calibration
