@@ -1,6 +1,6 @@
 # The simulator's KITTI-layout output (the default, CPU-sized setting): a 51.2 m x 51.2 m range
 # in front of the car and 0.32 m pillars, a 160 x 160 BEV grid. Everything else as real KITTI.
-# The range holds 98 % of the moderate val cars of the kitti_like preset (beyond 51 m few cars
+# The range holds nearly all moderate val cars of the kitti_like preset (beyond 51 m few cars
 # keep KITTI's 25 px moderate height); against 64 m x 64 m it costs 36 % fewer cells a step at
 # equal accuracy for the same frames seen (docs/training.md, "Sizing the main job's detector").
 _BASE_CONFIG_: kitti_dataset.yaml

@@ -87,7 +87,7 @@ class Trainer:
         self.resumed_from_epoch: Optional[int] = None
         if context.device.type == "cpu":
             # denormal floats (tiny gradients, BatchNorm terms) cost the CPU tens of cycles
-            # each; flushed to zero a step is 8-14 % faster (docs/training.md, Throughput)
+            # each; flushed to zero, steps are faster (docs/training.md, Throughput)
             torch.set_flush_denormal(True)
 
     # -- state -------------------------------------------------------------------------------
