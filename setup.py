@@ -1,12 +1,19 @@
 """st3d_plugin: LiDAR Distillation (Wei et al., ECCV 2022) as a plugin for ST3D-style UDA."""
 from setuptools import find_packages, setup
 
+# The built-in configs/ and patches/ stay at the repository root; a non-editable install ships them
+# inside the package as st3d_plugin/_data/configs and st3d_plugin/_data/patches, which
+# st3d_plugin/resources.py finds (an editable install and a checkout use the root folders).
+DATA = {"st3d_plugin._data.configs": "configs", "st3d_plugin._data.patches": "patches"}
+
 setup(
     name="st3d_plugin",
     version="0.1.0",
     description="LiDAR Distillation pretraining for ST3D-style unsupervised domain adaptation "
     "of LiDAR 3-D detectors, from high-beam to low-beam sensors",
-    packages=find_packages(include=["st3d_plugin", "st3d_plugin.*"]),
+    packages=find_packages(include=["st3d_plugin", "st3d_plugin.*"]) + list(DATA),
+    package_dir=DATA,
+    package_data={name: ["**/*.yaml", "**/*.md"] for name in DATA},
     python_requires=">=3.9",
     # torch is pinned by the Makefile (CPU wheel); GPU users install their own build first.
     install_requires=[

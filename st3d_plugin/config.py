@@ -13,8 +13,9 @@ import yaml
 from easydict import EasyDict
 
 from st3d_plugin.errors import InputError
+from st3d_plugin.resources import config_dir
 
-CONFIG_ROOT = Path(__file__).resolve().parent.parent / "configs"
+CONFIG_ROOT = config_dir()
 BASE_KEY = "_BASE_CONFIG_"
 
 

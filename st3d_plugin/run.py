@@ -14,11 +14,17 @@ subsets and epochs. For each setting and seed the steps are::
     oracle      trained with target labels (the pseudo target's thinned scans, or the real
                 target)
 
-Each step writes ``result.json`` atomically under ``OUTPUT/<preset>/<setting>/seed_<s>/<step>/``
-(the source model: ``OUTPUT/<preset>/source_<sim preset>/seed_<s>/source/``, shared by the
-settings of one simulated preset, as the four KITTI-like pseudo targets are) once it is
-complete; a rerun reuses it, and a step cut short resumes from its checkpoints (the
-trainers' own resume). A step whose folder holds a result of another definition is an InputError.
+Each step is computed in ``OUTPUT/steps/<step>-<identity>/``, its identity a digest of what it
+computes from: the config sections it reads, fully resolved (bases merged, the preset's SET and
+STEP_SET applied, paths to the data and checkpoints replaced by their roles), its seed, the batch
+size, the simulated data's definition and the identities of the steps it needs. The folder holds
+``definition.json`` from the start and ``result.json``, written atomically, once complete. A rerun
+reuses every step whose identity is unchanged (shared across settings, seeds' tables and
+presets alike), re-runs exactly the steps whose inputs changed, each in a new folder, and logs
+which and why (the keys that differ from the result linked before); a step cut short resumes
+from its checkpoints (the trainers' own resume). ``OUTPUT/<preset>/<setting>/seed_<s>/<step>``
+links to the folder the table used. Code changes are not part of the identity: after an update
+that changes results, use another ``--output``.
 Every row but source_val is evaluated on the same target val split (KITTI AP, R40, moderate, Car IoU 0.7): for a
 pseudo target (``16*`` etc.) the source val split thinned with the run's seed, as
 ``DATA_CONFIG_TAR.PSEUDO_BEAMS`` and the LD stage evaluation both do.
@@ -27,6 +33,7 @@ from __future__ import annotations
 
 import copy
 import json
+import os
 import resource
 import statistics
 import time
@@ -38,23 +45,26 @@ import torch
 import yaml
 
 from st3d_plugin.config import apply_overrides, load_config, override_pairs, read_yaml_mapping
-from st3d_plugin.distill.progressive import (RunOptions, plan_from_config, resolve_ld_config,
-                                             run_progressive)
+from st3d_plugin.distill.progressive import (LD_SECTIONS, RunOptions, plan_from_config,
+                                             resolve_ld_config, run_progressive)
 from st3d_plugin.engine.checkpoint import checkpoint_name
 from st3d_plugin.engine.distributed import DistContext
 from st3d_plugin.engine.evaluation import evaluate
-from st3d_plugin.engine.pipeline import load_weights, train_detector
+from st3d_plugin.engine.pipeline import TRAINING_SECTIONS, load_weights, train_detector
 from st3d_plugin.errors import InputError
 from st3d_plugin.fileio import PathLike, atomic_write_text
+from st3d_plugin.identity import describe, differences, digest, plain
 from st3d_plugin.models.build import build_detector
-from st3d_plugin.selftrain.loop import self_train
+from st3d_plugin.selftrain.loop import SELF_TRAIN_SECTIONS, self_train
 from st3d_plugin.selftrain.target_dataset import build_target
-from st3d_plugin.sim.presets import ensure_preset, preset_frames
+from st3d_plugin.sim.presets import MANIFEST, ensure_preset, preset_frames, preset_root
+from st3d_plugin.resources import config_dir
 
-REPO = Path(__file__).resolve().parents[1]
-RUN_PRESET_DIR = REPO / "configs" / "run"
-ST3D_CONFIGS = REPO / "configs" / "st3d"
+RUN_PRESET_DIR = config_dir("run")
+ST3D_CONFIGS = config_dir("st3d")
 RESULT = "result.json"
+DEFINITION = "definition.json"  # written when a step starts: what its folder is computed from
+STEPS_DIR = "steps"  # OUTPUT/steps/<step>-<identity>/: every preset's and setting's steps
 METRICS = (("AP_BEV", "bev"), ("AP_3D", "3d"))  # R40, moderate, the class's official IoU
 
 
@@ -77,24 +87,22 @@ SETTINGS: Dict[str, Setting] = {
     "cross": Setting("waymo_to_nuscenes", None, "cross_",
                      "Waymo-like 64 -> nuScenes-like 32 (cross-sensor)"),
 }
-# step: (what it needs first, its config leaf, its row label in the table)
-STEPS: Dict[str, Tuple[Tuple[str, ...], str, str]] = {
-    "source": ((), "source_only", "source model"),
-    "source_val": (("source",), "source_only", "source model on source val"),
-    "direct": (("source",), "source_only", "direct transfer"),
-    "st3d": (("source",), "st3d", "ST3D"),
-    "ld": (("source",), "ld", "LD"),
-    "ld_st3d": (("ld",), "ld_st3d", "LD + ST3D"),
-    "oracle": (("source",), "source_only", "oracle (target labels)"),
+EVAL_SECTIONS = ("CLASS_NAMES", "MODEL", "DATA_CONFIG_TAR")  # what evaluate_on_target reads
+# step: (what it needs first, its config leaf, its row label in the table, the config sections
+# its computation reads: only those enter its identity, so that tuning LIDAR_DISTILL.DISTILL
+# re-runs LD and what starts from it, not the source model)
+STEPS: Dict[str, Tuple[Tuple[str, ...], str, str, Tuple[str, ...]]] = {
+    "source": ((), "source_only", "source model", TRAINING_SECTIONS),
+    "source_val": (("source",), "source_only", "source model on source val", EVAL_SECTIONS),
+    "direct": (("source",), "source_only", "direct transfer", EVAL_SECTIONS),
+    "st3d": (("source",), "st3d", "ST3D", SELF_TRAIN_SECTIONS),
+    "ld": (("source",), "ld", "LD", LD_SECTIONS),
+    "ld_st3d": (("ld",), "ld_st3d", "LD + ST3D", SELF_TRAIN_SECTIONS),
+    # a pseudo target's oracle is one LD stage (LD_SECTIONS), a real one a plain training
+    "oracle": (("source",), "source_only", "oracle (target labels)",
+               LD_SECTIONS + EVAL_SECTIONS),
 }
 METHODS = ("source_val", "direct", "st3d", "ld", "ld_st3d", "oracle")
-# the EPOCHS and FRAMES each step reads itself; its result also depends on those of the steps
-# it needs (_used), so changing one re-runs only the steps that use it
-OWN_EPOCHS = {"source": ("SOURCE",), "source_val": (), "direct": (), "st3d": ("SELF_TRAIN",),
-              "ld": ("LD_STAGE",), "ld_st3d": ("SELF_TRAIN",), "oracle": ("ORACLE",)}
-OWN_FRAMES = {"source": ("SOURCE_TRAIN",), "source_val": ("VAL",), "direct": ("VAL",),
-              "st3d": ("TARGET_TRAIN", "VAL"), "ld": ("VAL",), "ld_st3d": ("TARGET_TRAIN", "VAL"),
-              "oracle": ("VAL",)}
 FRAME_KEYS = ("SOURCE_TRAIN", "TARGET_TRAIN", "VAL")
 EPOCH_KEYS = ("SOURCE", "LD_STAGE", "SELF_TRAIN", "ORACLE")
 COST_KEYS = ("TRAIN", "DISTILL", "INFER")
@@ -192,8 +200,7 @@ def with_options(preset: RunPreset, settings: Optional[Sequence[str]] = None,
                  overrides: Optional[Sequence[str]] = None) -> RunPreset:
     """The preset with ``--setting``, ``--seeds N`` (its first N seeds, or 0..N-1),
     ``--methods`` and ``--set KEY VALUE ...`` (added to its SET; values read as YAML) applied;
-    the outputs stay the preset's, so finished steps are shared (a step made with other SET
-    values is refused, not overwritten)."""
+    steps whose inputs these leave unchanged are reused, the others re-run."""
     out = preset
     if overrides:
         extra = {}
@@ -248,6 +255,7 @@ class Data:
     counts: Dict[str, int]  # FRAME_KEYS -> frames used
     # a real target's oracle trains on as many target frames as the source model had
     oracle_train: str
+    identity: str  # digest of the simulated preset's manifest: the frames' definition
 
 
 def prepare_data(setting: Setting, preset: RunPreset, data_dir: Optional[PathLike],
@@ -264,9 +272,11 @@ def prepare_data(setting: Setting, preset: RunPreset, data_dir: Optional[PathLik
         subset_split(source, "val", frames["VAL"])  # the LD runner reads the name from both
     counts = {key: min(frames[key] or sizes[split], sizes[split])
               for key, split in zip(FRAME_KEYS, ("train", "train", "val"))}
+    manifest = preset_root(setting.sim_preset, preset.sim_size, data_dir) / MANIFEST
     return Data(source, target, subset_split(source, "train", frames["SOURCE_TRAIN"]),
                 subset_split(target, "train", frames["TARGET_TRAIN"]), val, counts,
-                subset_split(target, "train", frames["SOURCE_TRAIN"]))
+                subset_split(target, "train", frames["SOURCE_TRAIN"]),
+                digest(json.loads(manifest.read_text())))
 
 
 def step_config(setting: Setting, step: str, data: Data, preset: RunPreset) -> Any:
@@ -278,7 +288,6 @@ def step_config(setting: Setting, step: str, data: Data, preset: RunPreset) -> A
         "DATA_CONFIG.DATA_SPLIT.train": data.source_train,
         "DATA_CONFIG.DATA_SPLIT.test": data.val,
         "DATA_CONFIG_TAR.DATA_PATH": str(data.target_root),
-        "DATA_CONFIG_TAR.DATA_SPLIT.train": data.target_train,
         "DATA_CONFIG_TAR.DATA_SPLIT.test": data.val,
         "OPTIMIZATION.NUM_EPOCHS": preset.epochs["SOURCE"],
     }
@@ -288,7 +297,8 @@ def step_config(setting: Setting, step: str, data: Data, preset: RunPreset) -> A
             values["LIDAR_DISTILL.TARGET_MODE"] = setting.mode
         else:
             values["LIDAR_DISTILL.TARGET_DATA_PATH"] = str(data.target_root)
-    if "SELF_TRAIN" in cfg:
+    if "SELF_TRAIN" in cfg:  # only self-training reads the unlabelled target train split
+        values["DATA_CONFIG_TAR.DATA_SPLIT.train"] = data.target_train
         values["SELF_TRAIN.OPTIMIZATION.NUM_EPOCHS"] = preset.epochs["SELF_TRAIN"]
     # SELF_TRAIN keys reach the self-training steps; unknown keys stay errors (apply_overrides)
     values.update({key: value for key, value in preset.overrides.items()
@@ -316,17 +326,6 @@ def evaluate_on_target(cfg: Mapping[str, Any], ckpt: Path, output_dir: Path,
                     context.device, progress)
 
 
-def _chain(step: str) -> List[str]:
-    """The step and every step it needs, directly or not."""
-    return [step] + [name for need in STEPS[step][0] for name in _chain(need)]
-
-
-def _used(step: str, own: Mapping[str, Sequence[str]], keys: Sequence[str]) -> List[str]:
-    """The ``keys`` read by the step or by any step it needs, in ``keys``' order."""
-    read = {key for name in _chain(step) for key in own[name]}
-    return [key for key in keys if key in read]
-
-
 @dataclass(frozen=True)
 class RunContext:
     preset: RunPreset
@@ -346,7 +345,10 @@ def _ld_config(cfg: Any, teacher: str, epochs: int, stage_epochs: int) -> Any:
 
 
 class SettingRun:
-    """The steps of one setting and seed, each reused when its result is on disk."""
+    """The steps of one setting and seed. A step's folder is named by its identity (a digest of
+    the config sections it reads, fully resolved, its seed, batch size, data and the identities
+    of the steps it needs): a result there is reused, anything else is computed in a new folder,
+    and ``OUTPUT/<preset>/<setting>/seed_<s>/<step>`` links to the folder the table used."""
 
     def __init__(self, run: RunContext, name: str, seed: int, data: Data) -> None:
         self.run = run
@@ -355,10 +357,8 @@ class SettingRun:
         self.seed = seed
         self.data = data
         self.root = run.output / run.preset.name / name / f"seed_{seed}"
-        # the pseudo targets of one simulated preset share its source model
-        self.shared = run.output / run.preset.name / f"source_{self.setting.sim_preset}" / \
-            f"seed_{seed}"
         self.results: Dict[str, Dict[str, Any]] = {}
+        self._identities: Dict[str, str] = {}
 
     def estimate_s(self, step: str) -> float:
         """Seconds the step should take on 2 free cores, from the preset's COST."""
@@ -381,19 +381,55 @@ class SettingRun:
         cfg = step_config(self.setting, "ld", self.data, self.run.preset)
         return plan_from_config(resolve_ld_config(cfg.LIDAR_DISTILL))[1]
 
-    def definition(self, step: str) -> Dict[str, Any]:
-        """What the step computes from; a stored result of another definition is not reused."""
+    def step_config(self, step: str, checkpoints: Mapping[str, str]) -> Any:
+        """The config the step computes with, ``checkpoints`` giving the checkpoint of each
+        step it needs (their paths, or placeholders when only the identity is wanted)."""
         preset = self.run.preset
-        setting = self.setting.sim_preset if step == "source" else self.name
-        return {"step": step, "setting": setting, "seed": self.seed,
-                "sim": [self.setting.sim_preset, preset.sim_size],
-                "frames": {key: self.data.counts[key]
-                           for key in _used(step, OWN_FRAMES, FRAME_KEYS)},
-                "epochs": {key: preset.epochs[key] for key in _used(step, OWN_EPOCHS, EPOCH_KEYS)},
-                "batch_size": preset.batch_size, "set": preset.overrides,
-                "step_set": {name: preset.step_overrides[name] for name in _chain(step)
-                             if name in preset.step_overrides},
-                "needs": list(STEPS[step][0])}
+        cfg = step_config(self.setting, step, self.data, preset)
+        if step == "source_val":  # the source split as the "target": no pseudo beams
+            cfg.DATA_CONFIG_TAR = copy.deepcopy(cfg.DATA_CONFIG)
+        elif step == "ld":
+            cfg = _ld_config(cfg, checkpoints["source"], preset.epochs["SOURCE"],
+                             preset.epochs["LD_STAGE"])
+        elif step == "oracle" and self.setting.mode is None:
+            cfg.DATA_CONFIG.DATA_PATH = str(self.data.target_root)
+            cfg.DATA_CONFIG.DATA_SPLIT.train = self.data.oracle_train
+            cfg.OPTIMIZATION.NUM_EPOCHS = preset.epochs["ORACLE"]
+        elif step == "oracle":
+            cfg = self._oracle_config(cfg, checkpoints["source"])
+        return cfg
+
+    def definition(self, step: str) -> Dict[str, Any]:
+        """What the step computes from, with data and checkpoints as identities, not paths."""
+        needs = STEPS[step][0]
+        cfg = plain(self.step_config(step, {need: f"<{need} checkpoint>" for need in needs}))
+        roots = {str(self.data.source_root): "<source data>",
+                 str(self.data.target_root): "<target data>"}
+        sections = {key: _replace_strings(cfg[key], roots) for key in STEPS[step][3]
+                    if key in cfg}
+        return {"step": step, "seed": self.seed, "batch_size": self.run.preset.batch_size,
+                "data": self.data.identity, "config": sections,
+                "needs": {need: self.identity(need) for need in needs}}
+
+    def identity(self, step: str) -> str:
+        if step not in self._identities:
+            self._identities[step] = digest(self.definition(step))
+        return self._identities[step]
+
+    def folder(self, step: str) -> Path:
+        return self.run.output / STEPS_DIR / f"{step}-{self.identity(step)[:16]}"
+
+    def _why(self, step: str, definition: Mapping[str, Any]) -> str:
+        """Why the step is computed: new, or how it differs from the result linked before."""
+        link = self.root / step
+        previous = link / DEFINITION if link.is_symlink() else None
+        if previous is None or not previous.is_file():
+            return "no earlier result"
+        try:
+            old = json.loads(previous.read_text())
+        except json.JSONDecodeError:
+            return f"the earlier definition {previous} is unreadable"
+        return "changed since the earlier result: " + describe(differences(old, definition))
 
     def get(self, step: str) -> Dict[str, Any]:
         """The step's result, computed (after what it needs) unless already on disk."""
@@ -401,24 +437,28 @@ class SettingRun:
             return self.results[step]
         for need in STEPS[step][0]:
             self.get(need)
-        out_dir = (self.shared if step == "source" else self.root) / step
+        out_dir, definition = self.folder(step), self.definition(step)
         path = out_dir / RESULT
-        definition = self.definition(step)
         label = f"{self.name} seed {self.seed}: {STEPS[step][2]}"
         if path.is_file():
             stored = json.loads(path.read_text())
             if stored.get("definition") != definition:
-                raise InputError(f"{path}: made with another definition ({stored.get('definition')}"
-                                 f"); delete {out_dir} or use another --output")
-            self.run.announce(f"== {label}: done earlier ({_clock(stored['wall_s'])}), reused")
+                raise InputError(f"{path}: holds a result of another definition "
+                                 f"({describe(differences(stored.get('definition'), definition))}"
+                                 f"); delete {out_dir}")
+            self.run.announce(f"== {label}: done earlier ({_clock(stored['wall_s'])}), reused "
+                              f"({out_dir})")
         else:
             self.run.announce(f"== {label}: {self._what(step)} (estimated "
-                              f"~{_clock(self.estimate_s(step))} on 2 free cores)")
+                              f"~{_clock(self.estimate_s(step))} on 2 free cores) in {out_dir}: "
+                              f"{self._why(step, definition)}")
+            _start_definition(out_dir, definition)
             start, cpu = time.monotonic(), _cpu_s()
             stored = {"definition": definition, **self._compute(step, out_dir)}
             stored["wall_s"] = round(time.monotonic() - start, 1)
             stored["cpu_s"] = round(_cpu_s() - cpu, 1)
             atomic_write_text(path, json.dumps(stored, indent=2, sort_keys=True) + "\n")
+        _link(self.root / step, out_dir)
         self.results[step] = stored
         return stored
 
@@ -448,33 +488,31 @@ class SettingRun:
                 "seed": self.seed, "progress": self.run.progress}
 
     def _compute(self, step: str, out_dir: Path) -> Dict[str, Any]:
-        preset, run = self.run.preset, self.run
-        cfg = step_config(self.setting, step, self.data, preset)
-        opts = self._options()
+        run, opts = self.run, self._options()
+        checkpoints = {need: self.results[need]["checkpoint"] for need in STEPS[step][0]}
+        cfg = self.step_config(step, checkpoints)
         car = cfg.CLASS_NAMES[0]
         if step == "source":
             trainer = train_detector(cfg, out_dir, run.context, max_ckpt_save_num=1, **opts)
             return {"checkpoint": str(out_dir / "ckpt" / checkpoint_name(trainer.epoch))}
         if step in ("direct", "source_val"):
-            if step == "source_val":  # the source split as the "target": no pseudo beams
-                cfg.DATA_CONFIG_TAR = copy.deepcopy(cfg.DATA_CONFIG)
-            results = evaluate_on_target(cfg, Path(self.results["source"]["checkpoint"]),
-                                         out_dir / "eval", run.context, opts["batch_size"],
-                                         opts["workers"], self.seed, opts["progress"])
+            results = evaluate_on_target(cfg, Path(checkpoints["source"]), out_dir / "eval",
+                                         run.context, opts["batch_size"], opts["workers"],
+                                         self.seed, opts["progress"])
             return {"ap": _ap_row(results, car), "results": results}
+        if step == "oracle" and self.setting.mode is None:  # a real target: its own labels
+            trainer = train_detector(cfg, out_dir, run.context, max_ckpt_save_num=1, **opts)
+            ckpt = out_dir / "ckpt" / checkpoint_name(trainer.epoch)
+            results = evaluate_on_target(cfg, ckpt, out_dir / "eval", run.context,
+                                         opts["batch_size"], opts["workers"], self.seed,
+                                         opts["progress"])
+            return {"checkpoint": str(ckpt), "ap": _ap_row(results, car), "results": results}
         if step in ("st3d", "ld_st3d"):
-            start = self.results["source" if step == "st3d" else "ld"]["checkpoint"]
+            start = checkpoints["source" if step == "st3d" else "ld"]
             result = self_train(cfg, start, out_dir, run.context, max_ckpt_save_num=1, **opts)
             return {"checkpoint": str(result.checkpoint), "ap": _ap_row(result.results, car),
                     "results": result.results}
-        source_ckpt = self.results["source"]["checkpoint"]
-        if step == "ld":
-            cfg = _ld_config(cfg, source_ckpt, preset.epochs["SOURCE"], preset.epochs["LD_STAGE"])
-        elif self.setting.mode is None:
-            return self._cross_oracle(out_dir)
-        else:
-            cfg = self._oracle_config(cfg, source_ckpt)
-        done = run_progressive(cfg, out_dir, RunOptions(
+        done = run_progressive(cfg, out_dir, RunOptions(  # LD, and a pseudo target's oracle
             run.context, opts["batch_size"], opts["workers"], opts["seed"], None, 1,
             opts["progress"]))
         results = done.records[-1]["results"]
@@ -491,23 +529,48 @@ class SettingRun:
         ld = cfg.LIDAR_DISTILL
         ld.TARGET_MODE, ld.STAGES = None, [self.setting.mode]
         ld.USE_MIMIC, ld.INIT_STUDENT_FROM_TEACHER = False, False
+        ld.pop("DISTILL", None)  # not read without the mimic: tuning it keeps the oracle
         ld.TEACHER_CKPT = source_ckpt
         ld.STAGE_EPOCHS = [self.run.preset.epochs["SOURCE"], self.run.preset.epochs["ORACLE"]]
         return cfg
 
-    def _cross_oracle(self, out_dir: Path) -> Dict[str, Any]:
-        cfg = step_config(self.setting, "oracle", self.data, self.run.preset)
-        cfg.DATA_CONFIG.DATA_PATH = str(self.data.target_root)
-        cfg.DATA_CONFIG.DATA_SPLIT.train = self.data.oracle_train
-        opts = self._options()
-        trainer = train_detector(cfg, out_dir, self.run.context, epochs=self.run.preset.epochs[
-            "ORACLE"], max_ckpt_save_num=1, **opts)
-        ckpt = out_dir / "ckpt" / checkpoint_name(trainer.epoch)
-        results = evaluate_on_target(cfg, ckpt, out_dir / "eval", self.run.context,
-                                     opts["batch_size"], opts["workers"], self.seed,
-                                     opts["progress"])
-        return {"checkpoint": str(ckpt), "ap": _ap_row(results, cfg.CLASS_NAMES[0]),
-                "results": results}
+
+def _replace_strings(node: Any, table: Mapping[str, str]) -> Any:
+    """``node`` with every string found in ``table`` replaced (paths -> their role)."""
+    if isinstance(node, dict):
+        return {key: _replace_strings(value, table) for key, value in node.items()}
+    if isinstance(node, list):
+        return [_replace_strings(value, table) for value in node]
+    return table.get(node, node) if isinstance(node, str) else node
+
+
+def _start_definition(out_dir: Path, definition: Mapping[str, Any]) -> None:
+    """The step folder's definition, written before anything else in it; a folder that holds
+    another one (a digest prefix collision, or a hand edit) is refused, not mixed."""
+    path = out_dir / DEFINITION
+    if path.is_file():
+        try:
+            stored = json.loads(path.read_text())
+        except json.JSONDecodeError as exc:
+            raise InputError(f"{path}: unreadable ({exc}); delete {out_dir}") from exc
+        if stored != plain(definition):
+            raise InputError(f"{path}: {out_dir} was started for another definition "
+                             f"({describe(differences(stored, definition))}); delete it")
+        return
+    atomic_write_text(path, json.dumps(definition, indent=2, sort_keys=True) + "\n")
+
+
+def _link(link: Path, target: Path) -> None:
+    """``link`` -> ``target`` (relative), replaced atomically: where the table's step lives."""
+    link.parent.mkdir(parents=True, exist_ok=True)
+    relative = os.path.relpath(target, link.parent)
+    if link.is_symlink() and os.readlink(link) == relative:
+        return
+    tmp = link.with_name(f".{link.name}.tmp-link")
+    if tmp.is_symlink() or tmp.exists():
+        tmp.unlink()
+    os.symlink(relative, tmp)
+    os.replace(tmp, link)
 
 
 def _cpu_s() -> float:

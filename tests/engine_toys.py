@@ -1,7 +1,7 @@
 """A tiny model and dataset on the batch-dict contract, so the engine tests need no detector."""
 from __future__ import annotations
 
-from typing import Any, Dict, List
+from typing import Any, Callable, Dict, List, Optional
 
 import numpy as np
 import torch
@@ -64,6 +64,65 @@ class CountingHook(HookBase):
 
     def load_state_dict(self, state: Dict[str, Any]) -> None:
         self.steps_ = state["steps"]
+
+
+class HeadHook(HookBase):
+    """Trains a module of its own, built on first use as the distillation ROI head is:
+    ``loss_head`` = ``scale`` * mse(head(pred), y)."""
+
+    def __init__(self, scale: float = 1.0) -> None:
+        self.scale = scale
+        self.head_: Optional[torch.nn.Linear] = None
+
+    def losses(self, batch: Dict[str, Any]) -> Dict[str, torch.Tensor]:
+        if self.head_ is None:
+            self.head_ = torch.nn.Linear(1, 1)
+            self.add_trainable(self.head_)
+        out = self.head_(batch["pred"][:, None]).squeeze(-1)
+        return {"loss_head": self.scale * torch.nn.functional.mse_loss(out, batch["y"])}
+
+    def state_dict(self) -> Dict[str, Any]:
+        return {} if self.head_ is None else {"head": self.head_.state_dict()}
+
+    def load_state_dict(self, state: Dict[str, Any]) -> None:
+        self.head_ = torch.nn.Linear(1, 1)
+        self.head_.load_state_dict(state["head"])
+        self.add_trainable(self.head_)
+
+
+class FaultHook(HookBase):
+    """Adds ``loss_fault``, 0 except at iteration ``at`` (counted from 1): NaN there (``kind``
+    "nan"), or a term of value 0 whose gradient is infinite, sqrt at 0 (``kind`` "grad")."""
+
+    def __init__(self, at: int, kind: str) -> None:
+        self.at, self.kind = at, kind
+
+    def losses(self, batch: Dict[str, Any]) -> Dict[str, torch.Tensor]:
+        pred = batch["pred"]
+        if self.trainer.iteration + 1 != self.at:
+            return {"loss_fault": 0.0 * pred.sum()}
+        if self.kind == "nan":
+            return {"loss_fault": float("nan") * pred.sum()}
+        return {"loss_fault": torch.sqrt(pred - pred.detach()).sum()}
+
+
+class LrHook(HookBase):
+    """Records every param group's lr at each step."""
+
+    def __init__(self) -> None:
+        self.lrs: List[List[float]] = []
+
+    def after_step(self) -> None:
+        self.lrs.append([group["lr"] for group in self.trainer.optimizer.param_groups])
+
+
+def with_step_clock(make: Callable[..., Any], *args: Any, **kwargs: Any) -> Any:
+    """``make(*args, clock=..., **kwargs)`` (a Trainer) with a clock that reads one minute per
+    optimiser step, so ``ckpt_save_interval_minutes`` puts ``latest_model.pth`` at chosen
+    iterations."""
+    made: List[Any] = []
+    made.append(make(*args, clock=lambda: 60.0 * made[0].iteration, **kwargs))
+    return made[0]
 
 
 def toy_loader(dataset: ToyDataset, batch_size: int = 4, sampler: Any = None

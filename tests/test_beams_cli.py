@@ -149,7 +149,11 @@ def test_bad_inputs_exit_2_naming_the_file(capsys, tmp_path):
         single = tmp_path / f"dst_{path.stem}"
         code, _, err = run(capsys, "downsample", path, "--beams", 64, "--mode", "16",
                            "--method", "uniform", "--output", single, "--quiet")
-        assert code == 2 and message in err
+        assert code == 3 and "1 of 1 frames failed" in err and message in err
+        assert not (single / path.name).exists()
+        code, _, err = run(capsys, "downsample", path, "--beams", 64, "--mode", "16",
+                           "--method", "uniform", "--output", single, "--quiet", "--fail-fast")
+        assert code == 2 and message in err and "failed" not in err
         assert not (single / path.name).exists()
         assert not list(tmp_path.rglob("*.part"))
 
@@ -212,3 +216,96 @@ def test_downsample_of_a_kitti_root_links_the_rest_of_it(capsys, scans, tmp_path
     bare = tmp_path / "bare"
     run(capsys, "downsample", scans, "--mode", "16*", "--output", bare, "--quiet", "--no-links")
     assert not (bare / "ImageSets").exists()
+
+
+@pytest.fixture()
+def mixed(scans: Path) -> dict:
+    """The three good sweeps of ``scans`` renamed 000000, 000002, 000004, between a truncated
+    000001 and a 000003 with a NaN point: {name: the reason a listing should give}."""
+    folder = scans / "training" / "velodyne"
+    for old, new in (("000002", "000004"), ("000001", "000002")):
+        (folder / f"{old}.bin").rename(folder / f"{new}.bin")
+    (folder / "000001.bin").write_bytes(b"\0" * 1234)
+    nan = read_points(folder / "000002.bin")
+    nan[5, 2] = np.nan
+    write_points(folder / "000003.bin", nan)
+    return {"000001.bin": "size 1234 bytes is not a multiple of the 16-byte kitti row",
+            "000003.bin": "1 points have NaN or infinite coordinates (first at row 5)"}
+
+
+def _listed(err: str, mixed: dict, scans: Path) -> None:
+    """stderr lists each bad file, by its path, with its reason, one per line."""
+    for name, message in mixed.items():
+        path = scans / "training" / "velodyne" / name
+        assert any(line.strip().startswith(f"{path}: ") and message in line
+                   for line in err.splitlines()), err
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_downsample_finishes_the_good_frames_lists_the_bad_and_resumes(capsys, scans, mixed,
+                                                                         tmp_path, workers):
+    dst = tmp_path / "out"
+    velodyne = dst / "training" / "velodyne"
+    argv = ("downsample", scans, "--mode", "16*", "--output", dst, "--quiet")
+    code, out, err = run(capsys, *argv, "--workers", workers)
+    assert code == 3, err
+    assert "3 frames written, 0 already done, 2 failed" in out
+    assert "2 of 5 frames failed" in err
+    _listed(err, mixed, scans)
+    assert sorted(p.name for p in velodyne.glob("*.bin")) == ["000000.bin", "000002.bin",
+                                                              "000004.bin"]
+    manifest = json.loads((dst / "beams_manifest.json").read_text())
+    assert manifest["complete"] is False and manifest["frames"] == 3
+    assert sorted(manifest["failed"]) == ["training/velodyne/000001.bin",
+                                          "training/velodyne/000003.bin"]
+    assert mixed["000001.bin"] in manifest["failed"]["training/velodyne/000001.bin"]
+    assert not list(dst.rglob("*.part"))
+    # a rerun retries the failed frames only: still bad, still listed, still incomplete
+    code, out, err = run(capsys, *argv)
+    assert code == 3 and "0 frames written, 3 already done, 2 failed" in out
+    _listed(err, mixed, scans)
+    # fixed: the rerun makes the two missing frames and marks the folder complete
+    folder = scans / "training" / "velodyne"
+    for name in mixed:
+        write_points(folder / name, synthetic_scan(per_beam=200, seed=int(name[:6]))[0])
+    code, out, err = run(capsys, *argv)
+    assert code == 0 and "2 frames written, 3 already done" in out and "failed" not in out + err
+    manifest = json.loads((dst / "beams_manifest.json").read_text())
+    assert manifest["complete"] is True and manifest["frames"] == 5 and manifest["failed"] == {}
+    assert len(list(velodyne.glob("*.bin"))) == 5
+
+
+def test_downsample_fail_fast_stops_at_the_first_bad_frame(capsys, scans, mixed, tmp_path):
+    dst = tmp_path / "out"
+    code, _, err = run(capsys, "downsample", scans, "--mode", "16*", "--output", dst, "--quiet",
+                       "--workers", 1, "--fail-fast")
+    assert code == 2 and mixed["000001.bin"] in err and mixed["000003.bin"] not in err
+    assert [p.name for p in (dst / "training" / "velodyne").glob("*.bin")] == ["000000.bin"]
+    assert json.loads((dst / "beams_manifest.json").read_text())["complete"] is False
+
+
+def test_downsample_stops_when_the_reference_scan_is_bad(capsys, scans, tmp_path):
+    first = scans / "training" / "velodyne" / "000000.bin"
+    first.write_bytes(first.read_bytes()[:-4])  # the beam model of every frame is fitted on it
+    code, _, err = run(capsys, "downsample", scans, "--mode", "16*", "--output", tmp_path / "o",
+                       "--quiet", "--workers", 1)
+    assert code == 2 and f"{first}: size" in err and "the first scan" in err
+    assert not list((tmp_path / "o").rglob("*.bin"))
+
+
+def test_stats_of_the_good_scans_lists_the_bad(capsys, scans, mixed):
+    code, out, err = run(capsys, "stats", scans, "--json")
+    assert code == 3, err
+    stats = json.loads(out)
+    assert stats["frames"] == 3 and stats["beams"] == 64 and stats["points_per_beam"] == 200
+    assert sorted(Path(p).name for p in stats["failed"]) == ["000001.bin", "000003.bin"]
+    assert "2 of 5 scans failed" in err
+    _listed(err, mixed, scans)
+    code, out, err = run(capsys, "stats", scans)  # text output too
+    assert code == 3 and "frames: 3" in out and "failed: 2" in out
+    code, out, err = run(capsys, "stats", scans, "--fail-fast")
+    assert code == 2 and out == "" and mixed["000001.bin"] in err
+    assert mixed["000003.bin"] not in err
+    code, out, err = run(capsys, "stats", scans / "training" / "velodyne" / "000003.bin",
+                         "--method", "uniform")
+    assert code == 3 and out == "" and mixed["000003.bin"] in err

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -190,17 +191,60 @@ def test_intensity_scales_ranges_around_neutral():
 def test_unknown_names_and_keys_are_input_errors():
     with pytest.raises(InputError, match="NAME='random_world_shear'"):
         DataAugmentor({"AUG_CONFIG_LIST": [{"NAME": "random_world_shear"}]})
-    with pytest.raises(InputError, match="unknown key 'WORLD_ROT_ANGEL'"):
+    with pytest.raises(InputError, match=r"AUG_CONFIG_LIST\[0\]: unknown keys "
+                                         r"\['WORLD_ROT_ANGEL'\]; known: \['WORLD_ROT_ANGLE'\]"):
         DataAugmentor({"AUG_CONFIG_LIST": [{"NAME": "random_world_rotation",
                                             "WORLD_ROT_ANGEL": [0, 1]}]})
-    with pytest.raises(InputError, match="missing key 'ROT_PROB'"):
+    with pytest.raises(InputError, match=r"AUG_CONFIG_LIST\[0\]\.ROT_PROB is missing"):
         DataAugmentor({"AUG_CONFIG_LIST": [{"NAME": "random_object_rotation",
                                             "ROT_UNIFORM_NOISE": 0.3}]})
-    with pytest.raises(InputError, match="'z'"):
-        DataAugmentor({"AUG_CONFIG_LIST": [{"NAME": "random_world_flip",
-                                            "ALONG_AXIS_LIST": ["z"]}]})
-    with pytest.raises(InputError, match="unknown key 'AUG_LIST'"):
+    with pytest.raises(InputError, match=r"DATA_AUGMENTOR: unknown keys \['AUG_LIST'\]"):
         DataAugmentor({"AUG_LIST": []})
+    with pytest.raises(InputError, match=r"AUG_CONFIG_LIST=\['random_world_flip'\] should be a "
+                                         r"list of augmentation ops, each a mapping with a NAME"):
+        DataAugmentor({"AUG_CONFIG_LIST": ["random_world_flip"]})
+    with pytest.raises(InputError, match=r"DISABLE_AUG_LIST='gt_sampling' should be a list"):
+        DataAugmentor({"DISABLE_AUG_LIST": "gt_sampling"})
+
+
+ROTATION = {"NAME": "random_object_rotation", "ROT_UNIFORM_NOISE": [-0.3, 0.3], "ROT_PROB": 0.5}
+
+
+@pytest.mark.parametrize("op, key, value, wanted", [
+    (ROTATION, "ROT_PROB", "0.5", r"a number in \[0, 1\]"),  # YAML's quoted number: a string
+    (ROTATION, "ROT_PROB", 1.5, r"a number in \[0, 1\]"),
+    (ROTATION, "ROT_PROB", True, r"a number in \[0, 1\]"),
+    (ROTATION, "NUM_TRY", 0, "an integer >= 1"),
+    (ROTATION, "NUM_TRY", 2.5, "an integer >= 1"),
+    (ROTATION, "ROT_UNIFORM_NOISE", [0.3, -0.3], "low <= high"),
+    (ROTATION, "ROT_UNIFORM_NOISE", -0.3, "or a number v >= 0"),
+    ({"NAME": "random_world_rotation"}, "WORLD_ROT_ANGLE", [-45, 45], "radians"),  # degrees
+    ({"NAME": "random_world_rotation"}, "WORLD_ROT_ANGLE", "0.78", r"\[low, high\]"),
+    ({"NAME": "random_world_scaling"}, "WORLD_SCALE_RANGE", [-0.95, 1.05], "numbers > 0"),
+    ({"NAME": "random_world_scaling"}, "WORLD_SCALE_RANGE", [1.05, 0.95], "low <= high"),
+    ({"NAME": "random_world_scaling"}, "WORLD_SCALE_RANGE", 1.05, r"\[low, high\]"),
+    ({"NAME": "random_object_scaling"}, "SCALE_UNIFORM_NOISE", [0.0, 1.05], "numbers > 0"),
+    ({"NAME": "random_world_flip"}, "ALONG_AXIS_LIST", ["z"], r"axes among \['x', 'y'\]"),
+    ({"NAME": "random_world_flip"}, "ALONG_AXIS_LIST", "xy", r"axes among \['x', 'y'\]"),
+    ({"NAME": "normalize_object_size"}, "SIZE_RES", [0.5, "0.1", 0.1], "three numbers"),
+])
+def test_op_values_are_checked_when_the_augmentor_is_built(op, key, value, wanted):
+    """Each op's keys against its table, when the config is read, not in a loader worker."""
+    entry = dict(op, **{key: value})
+    flip = {"NAME": "random_world_flip", "ALONG_AXIS_LIST": ["x"]}
+    with pytest.raises(InputError, match=rf"^DATA_AUGMENTOR\.AUG_CONFIG_LIST\[1\]\.{key}="
+                                         rf"{re.escape(repr(value))} should be .*{wanted}"):
+        DataAugmentor({"AUG_CONFIG_LIST": [flip, entry]})
+    with pytest.raises(InputError, match=rf"\[1\]\.{key}="):  # a disabled op is checked too
+        DataAugmentor({"AUG_CONFIG_LIST": [flip, entry], "DISABLE_AUG_LIST": [op["NAME"]]})
+
+
+def test_defaults_fill_in_and_a_scalar_rotation_range_is_symmetric():
+    augmentor = DataAugmentor({"AUG_CONFIG_LIST": [ROTATION, {
+        "NAME": "random_world_rotation", "WORLD_ROT_ANGLE": 0.4}]})
+    assert augmentor.ops[0] == dict(ROTATION, NUM_TRY=50)
+    angles = [augment([augmentor.ops[1]], seed=s).record.entries[0]["angle"] for s in range(50)]
+    assert min(angles) < -0.2 and max(angles) > 0.2 and max(np.abs(angles)) <= 0.4
 
 
 def test_transform_objects_without_boxes_is_identity():

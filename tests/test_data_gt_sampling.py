@@ -225,26 +225,38 @@ def test_a_missing_database_names_the_path_and_the_command(tmp_path, sim_root):
 # ---- the op's configuration -----------------------------------------------------------------
 
 @pytest.mark.parametrize("changes, message", [
-    ({"DB_PATH": ["x"]}, "unknown key 'DB_PATH'"),
-    ({"SAMPLE_GROUPS": None}, "missing key 'SAMPLE_GROUPS'"),
-    ({"PREPARE": None}, "missing key 'PREPARE'"),
-    ({"NUM_POINT_FEATURES": "4"}, "NUM_POINT_FEATURES='4' should be an integer"),
-    ({"SAMPLE_GROUPS": ["Car15"]}, "SAMPLE_GROUPS entry 'Car15' should be 'Class:N'"),
-    ({"SAMPLE_GROUPS": "Car:15"}, "SAMPLE_GROUPS='Car:15' should be a list"),
-    ({"DB_INFO_PATH": INFO}, "DB_INFO_PATH=.* should be a list"),
-    ({"REMOVE_EXTRA_WIDTH": [0.0, 0.0]}, "REMOVE_EXTRA_WIDTH=.* should be three numbers"),
-    ({"LIMIT_WHOLE_SCENE": "yes"}, "LIMIT_WHOLE_SCENE='yes' should be True or False"),
-    ({"PREPARE": {"filter_by_size": []}}, "unknown PREPARE filter 'filter_by_size'"),
-    ({"PREPARE": {"filter_by_min_points": ["Car"]}}, "PREPARE.filter_by_min_points entry 'Car'"),
-    ({"PREPARE": {"filter_by_difficulty": ["hard"]}}, "PREPARE.filter_by_difficulty=.* list"),
-    ({"USE_ROAD_PLANE": True}, "USE_ROAD_PLANE: True is not supported.*no road planes"),
-    ({"DATABASE_WITH_FAKELIDAR": True}, "DATABASE_WITH_FAKELIDAR: True is not supported"),
+    ({"DB_PATH": ["x"]}, r": unknown keys \['DB_PATH'\]; known: \['DATABASE_WITH_FAKELIDAR'"),
+    ({"SAMPLE_GROUPS": None}, r"\.SAMPLE_GROUPS is missing"),
+    ({"PREPARE": None}, r"\.PREPARE is missing"),
+    ({"NUM_POINT_FEATURES": "4"}, r"\.NUM_POINT_FEATURES='4' should be an integer >= 3"),
+    ({"NUM_POINT_FEATURES": 2}, r"\.NUM_POINT_FEATURES=2 should be an integer >= 3"),
+    ({"SAMPLE_GROUPS": ["Car15"]}, r"\.SAMPLE_GROUPS=\['Car15'\] should be a list of 'Class:N'"),
+    ({"SAMPLE_GROUPS": "Car:15"}, r"\.SAMPLE_GROUPS='Car:15' should be a list"),
+    ({"DB_INFO_PATH": INFO}, r"\.DB_INFO_PATH=.* should be a non-empty list"),
+    ({"DB_INFO_PATH": []}, r"\.DB_INFO_PATH=\[\] should be a non-empty list"),
+    ({"REMOVE_EXTRA_WIDTH": [0.0, 0.0]}, r"\.REMOVE_EXTRA_WIDTH=.* should be three numbers >= 0"),
+    ({"REMOVE_EXTRA_WIDTH": [0.0, -0.1, 0.0]}, r"\.REMOVE_EXTRA_WIDTH=.* three numbers >= 0"),
+    ({"LIMIT_WHOLE_SCENE": "yes"}, r"\.LIMIT_WHOLE_SCENE='yes' should be True or False"),
+    ({"PREPARE": {"filter_by_size": []}}, r"\.PREPARE: unknown keys \['filter_by_size'\]"),
+    ({"PREPARE": {"filter_by_min_points": ["Car"]}},
+     r"\.PREPARE\.filter_by_min_points=\['Car'\] should be a list of 'Class:N'"),
+    ({"PREPARE": {"filter_by_difficulty": ["hard"]}},
+     r"\.PREPARE\.filter_by_difficulty=.* a list of difficulties to drop among \[-1, 0, 1, 2\]"),
+    ({"USE_ROAD_PLANE": True}, r"\.USE_ROAD_PLANE=True should be False: .*no road planes"),
+    ({"DATABASE_WITH_FAKELIDAR": True}, r"\.DATABASE_WITH_FAKELIDAR=True should be False"),
 ])
 def test_bad_keys_are_input_errors_naming_the_key(sim_root, changes, message):
-    with pytest.raises(InputError, match=rf"AUG_CONFIG_LIST\[0\] \(gt_sampling\): {message}"):
+    with pytest.raises(InputError, match=rf"^DATA_AUGMENTOR\.AUG_CONFIG_LIST\[0\]{message}"):
         parse_config(gt_op(**changes), "DATA_AUGMENTOR.AUG_CONFIG_LIST[0]")
-    with pytest.raises(InputError, match=message):  # checked in test mode too
+    with pytest.raises(InputError,  # checked in test mode too, the dataset naming its config
+                       match=rf"^DATA_CONFIG\.DATA_AUGMENTOR\.AUG_CONFIG_LIST\[0\]{message}"):
         dataset(sim_root, gt_op(**changes), training=False)
+
+
+def test_prepare_filters_parse():
+    config = parse_config(gt_op(PREPARE={"filter_by_difficulty": [-1, 2]}), "gt")
+    assert config.min_points == () and config.drop_difficulties == (-1, 2)
+    assert parse_config(gt_op(), "gt").min_points == (("Car", 5),)
 
 
 def test_gt_sampling_must_come_first_and_match_the_database(sim_root):

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import copy
 import logging
+import re
 from pathlib import Path
 
 import numpy as np
@@ -110,7 +111,8 @@ def test_bad_inputs_name_the_file_or_key(tmp_path):
     cfg = sim_cfg()
     bad = copy.deepcopy(cfg)
     bad.VOXEL_SIZE = [0.1, 0.1, 4]
-    with pytest.raises(InputError, match="unknown key 'VOXEL_SIZE'"):
+    with pytest.raises(InputError, match=r"DATA_CONFIG: unknown keys \['VOXEL_SIZE'\]; known: "
+                                         r"\['DATASET', "):
         KittiDataset(bad, CLASSES, True, root_path=root)
     bad = copy.deepcopy(cfg)
     bad.DATA_AUGMENTOR.AUG_CONFIG_LIST.append({"NAME": "gt_sampling"})  # pastes on the raw scan
@@ -125,6 +127,99 @@ def test_bad_inputs_name_the_file_or_key(tmp_path):
     np.save(root / "training" / "ring" / "000000.npy", np.zeros(5, np.uint8))
     with pytest.raises(InputError, match="000000.npy.*shape"):
         KittiDataset(cfg, CLASSES, True, root_path=root)[0]
+
+
+SIM_KITTI = CONFIGS / "sim_kitti.yaml"
+
+
+def _set(cfg, key: str, value) -> None:
+    """cfg[a][b][2][c] = value for key 'a.b[2].c'."""
+    parts = [int(p) if p.isdigit() else p for p in re.split(r"\.|\[|\]\.?", key) if p]
+    node = cfg
+    for part in parts[:-1]:
+        node = node[part]
+    node[parts[-1]] = value
+
+
+@pytest.mark.parametrize("key, value, wanted", [
+    ("DATA_AUGMENTOR.AUG_CONFIG_LIST[0].ROT_PROB", "0.5", r"a number in \[0, 1\]"),
+    ("DATA_AUGMENTOR.AUG_CONFIG_LIST[3].WORLD_SCALE_RANGE", [-1.05, 1.05], "numbers > 0"),
+    ("DATA_AUGMENTOR.AUG_CONFIG_LIST[3].WORLD_SCALE_RANGE", [1.05, 0.95], "low <= high"),
+    ("DATA_AUGMENTOR.AUG_CONFIG_LIST[1].ALONG_AXIS_LIST", "x", r"axes among \['x', 'y'\]"),
+    ("DATA_AUGMENTOR.AUG_CONFIG_LIST[1].ALONG_AXIS_LIST", ["x", "z"], r"among \['x', 'y'\]"),
+    ("DATA_PROCESSOR[2].VOXEL_SIZE", [0.32, 0.32], "three numbers > 0"),
+    ("DATA_PROCESSOR[2].MAX_POINTS_PER_VOXEL", 32.5, "an integer >= 1"),
+    ("DATA_PROCESSOR[2].MAX_POINTS_PER_VOXEL", "32", "an integer >= 1"),
+    ("POINT_CLOUD_RANGE", [0, -25.6, -3, 51.2, 25.6], "six numbers"),
+    ("POINT_CLOUD_RANGE", [0, 25.6, -3, 51.2, -25.6, 1], "each max > its min"),
+    ("FOV_POINTS_ONLY", "False", "True or False"),
+    ("IMAGE_SHAPE", [375.5, 1242], "two integers >= 1"),
+    ("POINT_FEATURE_ENCODING.used_feature_list", "xyz", "a list of distinct column names"),
+])
+def test_bad_values_fail_at_construction_naming_file_and_key(layout, key, value, wanted):
+    """Every value is checked when the dataset is built, in the main process, before a file is
+    read (the root does not exist here) or a loader worker starts."""
+    cfg = sim_cfg()
+    _set(cfg, key, value)
+    where = f"{SIM_KITTI}: DATA_CONFIG"
+    for training in (True, False):
+        with pytest.raises(InputError, match=rf"^{re.escape(f'{where}.{key}={value!r}')} "
+                                             rf"should be .*{wanted}"):
+            KittiDataset(cfg, CLASSES, training, root_path=layout / "missing", where=where)
+
+
+def test_unknown_key_in_an_entry_fails_at_construction(layout):
+    cfg = sim_cfg()
+    cfg.DATA_AUGMENTOR.AUG_CONFIG_LIST[2].ROT_ANGLE = 0.3  # random_world_rotation's key is WORLD_
+    with pytest.raises(InputError, match=re.escape(
+            f"{SIM_KITTI}: DATA_CONFIG.DATA_AUGMENTOR.AUG_CONFIG_LIST[2]: unknown keys "
+            f"['ROT_ANGLE']; known: ['WORLD_ROT_ANGLE']")):
+        KittiDataset(cfg, CLASSES, True, root_path=layout, where=f"{SIM_KITTI}: DATA_CONFIG")
+    cfg = sim_cfg()
+    cfg.DATA_PROCESSOR[0].REMOVE_OUTSIDE = True
+    with pytest.raises(InputError, match=re.escape(
+            "DATA_CONFIG_TAR.DATA_PROCESSOR[0]: unknown keys ['REMOVE_OUTSIDE']; known: "
+            "['REMOVE_OUTSIDE_BOXES']")):
+        KittiDataset(cfg, CLASSES, False, root_path=layout, where="DATA_CONFIG_TAR")
+
+
+def shipped_dataset_configs():
+    """(where, dataset config, class names) for every dataset config the repository ships: the
+    files under configs/dataset_configs/, and DATA_CONFIG / DATA_CONFIG_TAR of every config
+    under configs/ (the target without PSEUDO_BEAMS, as self-training splits it off; the source
+    with SN's op too when the config's pretraining is sn)."""
+    from st3d_plugin.pretrain.methods import with_size_normalisation
+    from st3d_plugin.selftrain.target_dataset import split_target_config
+
+    root = CONFIGS.parent
+    out = []
+    for path in sorted(root.rglob("*.yaml")):
+        cfg = load_config(path)
+        name = path.relative_to(root.parent)
+        if path.parent == CONFIGS:
+            out.append((f"{name}: DATA_CONFIG", cfg, ["Car"]))
+            continue
+        if "DATA_CONFIG" in cfg:
+            out.append((f"{name}: DATA_CONFIG", cfg.DATA_CONFIG, cfg.CLASS_NAMES))
+            if cfg.get("PRETRAIN_METHOD") == "sn":
+                out.append((f"{name}: DATA_CONFIG (sn)",
+                            with_size_normalisation(cfg).DATA_CONFIG, cfg.CLASS_NAMES))
+        if "DATA_CONFIG_TAR" in cfg:
+            out.append((f"{name}: DATA_CONFIG_TAR", split_target_config(cfg.DATA_CONFIG_TAR)[0],
+                        cfg.CLASS_NAMES))
+    return out
+
+
+def test_every_shipped_dataset_config_validates(layout):
+    configs = shipped_dataset_configs()
+    assert len(configs) >= 30 and any("DATA_CONFIG_TAR" in w for w, _, _ in configs)
+    used = set()
+    for where, cfg, names in configs:
+        for training in (True, False):
+            dataset = KittiDataset(cfg, names, training, root_path=layout, where=where)
+            used.update(op["NAME"] for op in dataset.augmentor.ops)
+    assert used == {"random_world_flip", "random_world_rotation", "random_world_scaling",
+                    "random_object_scaling", "random_object_rotation", "normalize_object_size"}
 
 
 def test_predictions_to_annotations_round_trip(tmp_path, layout):

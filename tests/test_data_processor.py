@@ -1,6 +1,8 @@
 """Point processor: range masks, shuffle alignment, pillar voxelisation caps and coordinates."""
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 
@@ -87,11 +89,46 @@ def test_processor_config_errors():
         DataProcessor([{"NAME": "voxelize"}], RANGE, True)
     bad = processor_cfg()
     bad[2] = dict(bad[2], MAX_VOXELS=3)
-    with pytest.raises(InputError, match="unknown key 'MAX_VOXELS'"):
+    with pytest.raises(InputError, match=r"DATA_PROCESSOR\[2\]: unknown keys \['MAX_VOXELS'\]; "
+                                         r"known: \['MAX_NUMBER_OF_VOXELS', "):
         DataProcessor(bad, RANGE, True)
-    bad[2] = dict(processor_cfg()[2], VOXEL_SIZE=[0.1, 0.1])
-    with pytest.raises(InputError, match="VOXEL_SIZE"):
+    with pytest.raises(InputError, match="DATA_PROCESSOR=.* should be a list of processor steps"):
+        DataProcessor({"NAME": "shuffle_points"}, RANGE, True)
+
+
+@pytest.mark.parametrize("step, key, value, wanted", [
+    (2, "VOXEL_SIZE", [0.1, 0.1], r"three numbers > 0"),
+    (2, "VOXEL_SIZE", [0.1, 0.0, 4], r"three numbers > 0"),
+    (2, "VOXEL_SIZE", [0.1, 0.1, "4"], r"three numbers > 0"),
+    (2, "MAX_POINTS_PER_VOXEL", "32", "an integer >= 1"),
+    (2, "MAX_POINTS_PER_VOXEL", 32.5, "an integer >= 1"),
+    (2, "MAX_POINTS_PER_VOXEL", 0, "an integer >= 1"),
+    (0, "REMOVE_OUTSIDE_BOXES", "False", "True or False"),  # a truthy string
+])
+def test_step_values_are_checked_when_the_processor_is_built(step, key, value, wanted):
+    bad = processor_cfg()
+    bad[step] = dict(bad[step], **{key: value})
+    with pytest.raises(InputError, match=rf"^DATA_PROCESSOR\[{step}\]\.{key}="
+                                         rf"{re.escape(repr(value))} should be {wanted}"):
         DataProcessor(bad, RANGE, True)
+
+
+@pytest.mark.parametrize("step, key, value, message", [
+    (2, "MAX_NUMBER_OF_VOXELS", {"train": 100}, r"\[2\]\.MAX_NUMBER_OF_VOXELS\.test is missing"),
+    (2, "MAX_NUMBER_OF_VOXELS", {"train": 100, "test": -1},
+     r"\[2\]\.MAX_NUMBER_OF_VOXELS\.test=-1 should be an integer >= 1"),
+    (2, "MAX_NUMBER_OF_VOXELS", 100, r"\[2\]\.MAX_NUMBER_OF_VOXELS should be a mapping"),
+    (1, "SHUFFLE_ENABLED", {"train": "yes", "test": False},
+     r"\[1\]\.SHUFFLE_ENABLED\.train='yes' should be True or False"),
+    (1, "SHUFFLE_ENABLED", {"train": True, "val": False},
+     r"\[1\]\.SHUFFLE_ENABLED: unknown keys \['val'\]"),
+    (2, "VOXEL_SIZE", [16.0, 1.0, 4.0], r"\[2\]\.VOXEL_SIZE=\[16.0, 1.0, 4.0\] leaves no cell"),
+])
+def test_nested_step_values_are_checked(step, key, value, message):
+    bad = processor_cfg()
+    bad[step] = dict(bad[step], **{key: value})
+    with pytest.raises(InputError, match=message):
+        DataProcessor(bad, RANGE, False)
 
 
 def test_feature_encoder_selects_columns():
@@ -105,3 +142,11 @@ def test_feature_encoder_selects_columns():
         PointFeatureEncoder({"used_feature_list": ["x", "y", "z", "elongation"]})
     with pytest.raises(InputError, match="start with x, y, z"):
         PointFeatureEncoder({"used_feature_list": ["intensity", "x", "y", "z"]})
+    with pytest.raises(InputError, match=r"used_feature_list=\['x', 'y', 'z', 'z'\] should be a "
+                                         r"list of distinct column names"):
+        PointFeatureEncoder({"used_feature_list": ["x", "y", "z", "z"]})
+    with pytest.raises(InputError, match=r"ENCODING: unknown keys \['used_features'\]"):
+        PointFeatureEncoder({"used_features": ["x", "y", "z"]})
+    with pytest.raises(InputError, match=r"encoding_type='raw' should be one of "
+                                         r"\['absolute_coordinates_encoding'\]"):
+        PointFeatureEncoder({"encoding_type": "raw"})

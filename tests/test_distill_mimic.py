@@ -7,12 +7,18 @@ from __future__ import annotations
 
 import copy
 import math
+from pathlib import Path
+from typing import Optional
 
 import pytest
 import torch
 from torch import nn
 
+from engine_toys import SGD_CFG, CountingHook, LrHook, with_step_clock
 from st3d_plugin.distill.mimic import MimicHook, bev_geometry, resolve_distill_config
+from st3d_plugin.engine.checkpoint import LATEST_NAME, load_checkpoint
+from st3d_plugin.engine.optimization import build_optimizer, build_scheduler
+from st3d_plugin.engine.trainer import Trainer
 from st3d_plugin.errors import InputError
 
 PC_RANGE = [0.0, -8.0, -3.0, 16.0, 8.0, 1.0]
@@ -156,6 +162,9 @@ def test_bad_config_and_batches_are_rejected():
         resolve_distill_config({"ROI_HEAD": {"FC_CHANNELS": [0]}})
     with pytest.raises(InputError, match="DISTILL.ROI_HEAD='on' should be a mapping"):
         resolve_distill_config({"ROI_HEAD": "on"})
+    with pytest.raises(InputError, match="ROI_HEAD: unknown key 'LR' \\(removed\\): the ROI "
+                                         "head trains in the detector's optimiser"):
+        resolve_distill_config({"ROI_HEAD": {"ENABLED": True, "LR": 0.001}})
     with pytest.raises(InputError, match="CLS_BG_THRESH_LO=0.6 should be <= "):
         resolve_distill_config({"CLS_BG_THRESH_LO": 0.6})
     defaults = resolve_distill_config(None)
@@ -187,36 +196,40 @@ def test_geometry_from_arguments_or_batch():
         bev_geometry(bare, PC_RANGE[:4], VOXEL)
 
 
-def train_steps(student: nn.Module, hook: MimicHook, steps: int) -> list[dict]:
-    """The engine's step in miniature: forward, model + hook losses, backward, step, after_step."""
-    optimizer = torch.optim.SGD(student.parameters(), lr=0.01)
-    history = []
-    for step in range(steps):
-        batch = student(make_batch(student_seed=step, teacher_seed=step + 100))
-        terms = hook.losses(batch)
-        terms["loss_gt"] = batch["batch_cls_preds"].pow(2).mean()
-        optimizer.zero_grad()
-        torch.stack(list(terms.values())).sum().backward()
-        optimizer.step()
-        hook.after_step()
-        history.append({k: float(v.detach()) for k, v in terms.items()})
-    return history
+class ToyStudent(ToyDetector):
+    """The toy detector with a detection loss of its own, as the trainer needs."""
+
+    def losses(self, batch: dict) -> dict:
+        return {"loss_cls": batch["batch_cls_preds"].pow(2).mean()}
+
+
+def mimic_trainer(student: nn.Module, hooks: list, epochs: int, steps: int,
+                  ckpt_dir: Optional[Path] = None, cfg: dict = SGD_CFG, **kwargs) -> Trainer:
+    """The engine's Trainer on ``steps`` paired toy batches per epoch."""
+    optimizer = build_optimizer(student, cfg)
+    scheduler = build_scheduler(optimizer, steps, epochs, cfg)
+    batches = [make_batch(student_seed=i, teacher_seed=i + 100) for i in range(steps)]
+    return Trainer(student, optimizer, scheduler, batches, epochs, ckpt_dir=ckpt_dir,
+                   hooks=hooks, progress=False, precise_bn_batches=0, **kwargs)
+
+
+ROI_ON = {"ENABLED": True, "FC_CHANNELS": [32]}
 
 
 def test_light_roi_head_trains_and_leaves_a_plain_student():
     torch.manual_seed(3)
-    plain = ToyDetector()
+    plain = ToyStudent()
     student = copy.deepcopy(plain)
-    hook = hook_for(ToyDetector(), ROI_HEAD={"ENABLED": True, "FC_CHANNELS": [32]})
-    history = train_steps(student, hook, 3)
-    assert {"loss_mimic", "loss_roi_cls", "loss_roi_reg"} <= set(history[0])
-    assert all(math.isfinite(v) for h in history for v in h.values())
-    assert history[0]["loss_roi_reg"] > 0
+    hook = hook_for(ToyDetector(), ROI_HEAD=ROI_ON)
+    trainer = mimic_trainer(student, [hook], 1, 3)
+    trainer.train()
+    losses = trainer.last_losses
+    assert {"loss_mimic", "loss_roi_cls", "loss_roi_reg"} <= set(losses)
+    assert all(math.isfinite(v) for v in losses.values()) and losses["loss_roi_reg"] > 0
 
     # the head trained, and it lives in the hook, not in the student
     head_params = {id(p) for p in hook.roi_head_.parameters()}
     assert head_params.isdisjoint(id(p) for p in student.parameters())
-    assert hook.roi_head_.cls_layer.weight.grad is None  # stepped and cleared by after_step
 
     # same parameter names and shapes, same modules: the inference cost of a plain detector
     saved = student.state_dict()
@@ -233,6 +246,75 @@ def test_light_roi_head_trains_and_leaves_a_plain_student():
     assert not torch.equal(saved["backbone.0.weight"], plain.state_dict()["backbone.0.weight"])
 
 
+def test_roi_head_trains_on_the_loops_optimiser_and_schedule():
+    """The head's parameters are a param group of the trainer's optimiser; its lr follows the
+    schedule (halved after epoch 1)."""
+    torch.manual_seed(4)
+    hook, lrs = hook_for(ToyDetector(), ROI_HEAD=ROI_ON), LrHook()
+    trainer = mimic_trainer(ToyStudent(), [hook, lrs], 2, 2)
+    trainer.train()
+    assert trainer.optimizer.param_groups[1]["params"] == list(hook.roi_head_.parameters())
+    assert lrs.lrs == [[0.05, 0.05], [0.05, 0.05], [0.025, 0.025], [0.025, 0.025]]
+
+
+def test_roi_head_gradients_are_clipped_with_the_students():
+    """One step with a huge loss_mimic under GRAD_NORM_CLIP 0.1, and the same step unclipped:
+    the joint norm of student and head gradients is 0.1, and the head's gradient (from its own
+    losses, which loss_mimic does not touch) is scaled by the joint clip factor 0.1 / norm."""
+    def one_step(clip: Optional[float]) -> Trainer:
+        torch.manual_seed(4)
+        hook = hook_for(ToyDetector(), LOSS_WEIGHT=1e4, ROI_HEAD=ROI_ON)
+        trainer = mimic_trainer(ToyStudent(), [hook], 1, 1, grad_norm_clip=clip)
+        trainer.train()
+        return trainer
+
+    clipped, free = one_step(0.1), one_step(None)
+    norm = clipped.last_losses["grad_norm"]  # before clipping: loss_mimic dominates
+    assert norm > 10.0
+    grads = [p.grad for group in clipped.optimizer.param_groups for p in group["params"]
+             if p.grad is not None]
+    joint = torch.linalg.vector_norm(torch.stack([g.norm() for g in grads]))
+    assert float(joint) == pytest.approx(0.1, rel=1e-4)
+    for ours, theirs in zip(clipped.hooks[0].roi_head_.parameters(),
+                            free.hooks[0].roi_head_.parameters()):
+        torch.testing.assert_close(ours.grad, theirs.grad * (0.1 / norm), rtol=1e-4, atol=1e-12)
+
+
+def test_roi_head_resumes_mid_run_exactly(tmp_path):
+    """Killed at iteration 5 (2 batches into epoch 2) after the latest_model of iteration 4,
+    resumed in a new 'process': the same student and ROI head weights, bit for bit, as an
+    uninterrupted run, because the head's optimiser state is in the trainer's checkpoint."""
+    torch.manual_seed(5)
+    teacher, start = ToyDetector(), ToyStudent()
+
+    def run(ckpt_dir: Path, kill_at: int = -1) -> Trainer:
+        hook = hook_for(copy.deepcopy(teacher), ROI_HEAD=ROI_ON)
+        return with_step_clock(mimic_trainer, copy.deepcopy(start),
+                               [hook, CountingHook(kill_at)], 2, 3, ckpt_dir,
+                               cfg={**SGD_CFG, "OPTIMIZER": "adam"}, grad_norm_clip=10.0,
+                               ckpt_save_interval_minutes=1)
+
+    torch.manual_seed(6)
+    full = run(tmp_path / "full")
+    full.train()
+    torch.manual_seed(6)
+    with pytest.raises(KeyboardInterrupt):
+        run(tmp_path / "killed", kill_at=5).train()
+    latest = load_checkpoint(tmp_path / "killed" / LATEST_NAME)
+    assert (latest["it"], latest["epoch_batches"]) == (4, 1)
+    assert set(latest["hooks"]["0:MimicHook"]) == {"roi_head", "channels"}
+    assert len(latest["optimizer_state"]["param_groups"]) == 2  # student, ROI head
+
+    torch.manual_seed(7)
+    resumed = run(tmp_path / "killed")
+    resumed.train()
+    assert resumed.iteration == full.iteration == 6
+    for ours, theirs in ((resumed.model, full.model),
+                         (resumed.hooks[0].roi_head_, full.hooks[0].roi_head_)):
+        for (name, a), b in zip(ours.state_dict().items(), theirs.state_dict().values()):
+            assert torch.equal(a, b), name
+
+
 def test_roi_head_loss_reaches_the_student_features():
     student = ToyDetector()
     hook = hook_for(ToyDetector(), LOSS_WEIGHT=0.0, ROI_HEAD={"ENABLED": True})
@@ -241,20 +323,3 @@ def test_roi_head_loss_reaches_the_student_features():
     terms["loss_roi_reg"].backward()
     assert student.backbone[0].weight.grad.abs().sum() > 0
     assert hook.roi_head_.reg_layer.weight.grad.abs().sum() > 0
-
-
-def test_roi_head_state_survives_a_resume():
-    torch.manual_seed(5)
-    student = ToyDetector()
-    hook = hook_for(ToyDetector(), ROI_HEAD={"ENABLED": True, "FC_CHANNELS": [16]})
-    train_steps(student, hook, 1)
-    state = hook.state_dict()
-    resumed = MimicHook(hook.teacher, hook.cfg, point_cloud_range=PC_RANGE, voxel_size=VOXEL)
-    resumed.load_state_dict(state)  # the trainer restores hooks before before_train
-    resumed.prepare(torch.device("cpu"))
-    assert resumed.state_dict() is not state and resumed.state_dict().keys() == state.keys()
-    resumed.losses(student(make_batch()))  # builds the head, then restores its weights
-    for key, value in state["roi_head"].items():
-        torch.testing.assert_close(resumed.roi_head_.state_dict()[key], value)
-    assert resumed.roi_optimizer_.state_dict()["state"].keys() == \
-        state["roi_optimizer"]["state"].keys()

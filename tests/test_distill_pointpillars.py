@@ -68,7 +68,7 @@ def test_trained_student_is_a_plain_pointpillars(tmp_path):
     assert hook.roi_head_ is not None
 
     saved = load_checkpoint(tmp_path / "ckpt" / "checkpoint_epoch_1.pth")
-    assert set(saved["hooks"]["0:MimicHook"]) == {"roi_head", "roi_optimizer"}
+    assert set(saved["hooks"]["0:MimicHook"]) == {"roi_head", "channels"}
     weights = saved["model_state"]
     assert {k: v.shape for k, v in weights.items()} == {k: v.shape for k, v in
                                                         plain.state_dict().items()}

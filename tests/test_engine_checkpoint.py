@@ -8,9 +8,10 @@ import pytest
 import torch
 
 from engine_toys import ToyModel
-from st3d_plugin.engine.checkpoint import (load_checkpoint, load_model_state, newest_checkpoint,
-                                           numpy_scalar_globals, prune_checkpoints, rng_state,
-                                           save_checkpoint, set_rng_state)
+from st3d_plugin.engine.checkpoint import (LATEST_NAME, load_checkpoint, load_model_state,
+                                           numpy_scalar_globals, prune_checkpoints,
+                                           resume_checkpoint, rng_state, save_checkpoint,
+                                           set_rng_state)
 from st3d_plugin.errors import InputError
 
 
@@ -56,11 +57,28 @@ def test_newest_readable_checkpoint_and_pruning(tmp_path):
     for epoch in (1, 2, 10):
         save_checkpoint(tmp_path / f"checkpoint_epoch_{epoch}.pth", {"epoch": epoch})
     (tmp_path / "checkpoint_epoch_11.pth").write_bytes(b"PK\x03\x04 cut")
-    assert newest_checkpoint(tmp_path)["epoch"] == 10  # 11 is unreadable, 10 beats 2 numerically
+    path, state = resume_checkpoint(tmp_path)  # 11 is unreadable, 10 beats 2 numerically
+    assert path.name == "checkpoint_epoch_10.pth" and state["epoch"] == 10
     prune_checkpoints(tmp_path, 2)
     assert sorted(p.name for p in tmp_path.iterdir()) == [
         "checkpoint_epoch_10.pth", "checkpoint_epoch_11.pth"]
-    assert newest_checkpoint(tmp_path / "absent") is None
+    assert resume_checkpoint(tmp_path / "absent") is None
+
+
+def test_resume_takes_latest_model_only_when_it_is_further_on(tmp_path):
+    """latest_model.pth (mid-epoch) against the newest epoch checkpoint, by iterations done."""
+    assert resume_checkpoint(tmp_path) is None
+    save_checkpoint(tmp_path / "checkpoint_epoch_1.pth", {"epoch": 1, "it": 4})
+    save_checkpoint(tmp_path / LATEST_NAME, {"epoch": 1, "it": 6, "epoch_batches": 2})
+    path, state = resume_checkpoint(tmp_path)
+    assert path.name == LATEST_NAME and state["it"] == 6
+    save_checkpoint(tmp_path / "checkpoint_epoch_2.pth", {"epoch": 2, "it": 8})
+    assert resume_checkpoint(tmp_path)[0].name == "checkpoint_epoch_2.pth"
+    save_checkpoint(tmp_path / LATEST_NAME, {"epoch": 1, "it": 8, "epoch_batches": 4})
+    assert resume_checkpoint(tmp_path)[0].name == "checkpoint_epoch_2.pth"  # a tie: the epoch's
+    (tmp_path / LATEST_NAME).write_bytes(b"PK\x03\x04 cut")  # an unreadable one is skipped
+    (tmp_path / "checkpoint_epoch_2.pth").unlink()
+    assert resume_checkpoint(tmp_path)[0].name == "checkpoint_epoch_1.pth"
 
 
 def test_weights_of_another_model_are_an_input_error(tmp_path):

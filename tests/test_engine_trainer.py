@@ -1,7 +1,10 @@
-"""The training loop: hook order, named losses, clipping, resume after a kill, DDP on 2 CPUs."""
+"""The training loop: hook order, named losses, clipping, the non-finite guard, hook-owned
+modules, resume after a kill (at an epoch's end and inside one), DDP on 2 CPUs."""
 from __future__ import annotations
 
 import gc
+import math
+import re
 from pathlib import Path
 from typing import Dict, List
 
@@ -9,13 +12,14 @@ import pytest
 import torch
 import torch.multiprocessing as mp
 
-from engine_toys import SGD_CFG, CountingHook, ToyDataset, ToyModel, toy_loader
-from st3d_plugin.engine.checkpoint import list_checkpoints, load_checkpoint
+from engine_toys import (SGD_CFG, CountingHook, FaultHook, HeadHook, LrHook, ToyDataset,
+                         ToyModel, toy_loader, with_step_clock)
+from st3d_plugin.engine.checkpoint import LATEST_NAME, list_checkpoints, load_checkpoint
 from st3d_plugin.engine.distributed import DistContext, seed_everything
 from st3d_plugin.engine.hooks import HookBase
 from st3d_plugin.engine.optimization import build_optimizer, build_scheduler
 from st3d_plugin.engine.trainer import Trainer
-from st3d_plugin.errors import InputError
+from st3d_plugin.errors import InputError, NonFiniteLossError
 
 
 def make_trainer(epochs: int, ckpt_dir: Path = None, hooks=(), cfg=SGD_CFG, frames: int = 16,
@@ -26,6 +30,13 @@ def make_trainer(epochs: int, ckpt_dir: Path = None, hooks=(), cfg=SGD_CFG, fram
     scheduler = build_scheduler(optimizer, len(loader), epochs, cfg)
     return Trainer(model, optimizer, scheduler, loader, epochs, ckpt_dir=ckpt_dir, hooks=hooks,
                    progress=False, **kwargs)
+
+
+class StartHook(HookBase):
+    """Records the iteration a run starts (or resumes) at."""
+
+    def before_train(self) -> None:
+        self.start_ = self.trainer.iteration
 
 
 class RecordingHook(HookBase):
@@ -151,6 +162,81 @@ def test_resume_after_kill_equals_uninterrupted_run(tmp_path):
         "0:CountingHook": {"steps": 12}, "1:PreciseBNHook": {}}
 
 
+def test_resume_after_kill_inside_an_epoch_equals_uninterrupted_run(tmp_path):
+    """latest_model.pth every 1.5 steps' minutes: after iterations 2 and 6 (none at an epoch's
+    last step; the epoch checkpoint resets the clock and replaces it). Killed at iteration 7,
+    the run resumes 2 batches into epoch 2 and ends with bit-identical weights: the same
+    operations on the same numbers on one machine give the same bits."""
+    seed_everything(1)
+    full = make_trainer(3, tmp_path / "full", hooks=[CountingHook()],
+                        ckpt_save_interval_minutes=0)
+    full.train()
+
+    seed_everything(1)
+    killed = with_step_clock(make_trainer, 3, tmp_path / "killed",
+                             hooks=[CountingHook(kill_at=7)], ckpt_save_interval_minutes=1.5)
+    with pytest.raises(KeyboardInterrupt):
+        killed.train()
+    assert [p.name for p in list_checkpoints(tmp_path / "killed")] == ["checkpoint_epoch_1.pth"]
+    latest = load_checkpoint(tmp_path / "killed" / LATEST_NAME)
+    assert (latest["epoch"], latest["it"], latest["epoch_batches"]) == (1, 6, 2)
+    assert latest["hooks"]["0:CountingHook"] == {"steps": 6}
+
+    seed_everything(123)  # a new process: other seeds, other initial weights
+    resumed = with_step_clock(make_trainer, 3, tmp_path / "killed",
+                              hooks=[CountingHook(), StartHook()], ckpt_save_interval_minutes=1.5)
+    resumed.train()
+    assert resumed.hooks[1].start_ == 6 and resumed.resumed_from_epoch == 1
+    assert resumed.hooks[0].steps_ == full.hooks[0].steps_ == 12
+    for (name, a), b in zip(full.model.state_dict().items(), resumed.model.state_dict().values()):
+        assert torch.equal(a, b), name
+    assert resumed.epoch_means == full.epoch_means  # the epoch's first batches counted too
+    assert not (tmp_path / "killed" / LATEST_NAME).exists()  # superseded by the epoch's
+
+
+@pytest.mark.parametrize("kind, clip", [("nan", None), ("grad", None), ("grad", 10.0)])
+def test_non_finite_step_stops_the_run_and_saves_nothing_of_it(tmp_path, kind, clip):
+    """A NaN loss term, or an infinite gradient (checked on the clip's norm when clipping), at
+    iteration 6 (epoch 2): an error naming both, no checkpoint of epoch 2, the latest_model of
+    iteration 5 intact, and the weights as after iteration 5."""
+    seed_everything(0)
+    trainer = with_step_clock(make_trainer, 3, tmp_path, hooks=[FaultHook(6, kind)],
+                              grad_norm_clip=clip, ckpt_save_interval_minutes=1)
+    with pytest.raises(NonFiniteLossError) as caught:
+        trainer.train()
+    error = caught.value
+    assert (error.epoch, error.iteration, error.run) == (2, 6, str(tmp_path))
+    message = str(error)
+    assert f"{tmp_path}: non-finite loss at epoch 2, iteration 6" in message
+    if kind == "nan":
+        assert "loss_fault=nan" in message and math.isnan(error.terms["loss_fault"])
+    else:
+        assert error.terms["loss_fault"] == 0.0 and not math.isfinite(error.terms["grad_norm"])
+        assert re.search(r"grad_norm=(nan|inf)", message)
+    assert [p.name for p in list_checkpoints(tmp_path)] == ["checkpoint_epoch_1.pth"]
+    latest = load_checkpoint(tmp_path / LATEST_NAME)
+    assert latest["it"] == 5
+    for name, value in trainer.model.state_dict().items():
+        assert torch.isfinite(value).all() and torch.equal(value, latest["model_state"][name])
+
+
+def test_a_hooks_module_trains_in_the_one_optimiser():
+    """HeadHook builds its module in the first step: it joins the optimiser as a param group
+    on the schedule (lr halved after epoch 1) and under the clip of the joint gradient norm."""
+    seed_everything(0)
+    head, lrs = HeadHook(scale=1e6), LrHook()  # a huge loss_head: its gradients dominate
+    trainer = make_trainer(2, frames=8, hooks=[head, lrs], grad_norm_clip=0.1)
+    trainer.train()
+    groups = trainer.optimizer.param_groups
+    assert [p for p in groups[1]["params"]] == list(head.head_.parameters())
+    assert lrs.lrs == [[0.05, 0.05], [0.05, 0.05], [0.025, 0.025], [0.025, 0.025]]
+    grads = [p.grad for group in groups for p in group["params"]]
+    head_norm = torch.linalg.vector_norm(torch.stack([g.norm() for g in grads[-2:]]))
+    joint = torch.linalg.vector_norm(torch.stack([g.norm() for g in grads]))
+    assert trainer.last_losses["grad_norm"] > 10.0
+    assert float(joint) == pytest.approx(0.1, rel=1e-4) and 0 < float(head_norm) <= 0.1 + 1e-6
+
+
 def test_resume_with_other_hooks_is_an_input_error(tmp_path):
     make_trainer(1, tmp_path, frames=4, hooks=[CountingHook()]).train()
     with pytest.raises(InputError, match="hooks \\['0:CountingHook'\\] differ from this run's"):
@@ -173,11 +259,13 @@ def _ddp_worker(rank: int, world: int, init_file: str, out: str) -> None:
     model = ToyModel()
     optimizer = build_optimizer(model, SGD_CFG)
     scheduler = build_scheduler(optimizer, len(loader), 1, SGD_CFG)
+    head = HeadHook()  # built on each rank from its own seed: rank 0's must be broadcast
     trainer = Trainer(model, optimizer, scheduler, loader, 1, ckpt_dir=Path(out) / "ckpt",
                       context=DistContext(rank, world, torch.device("cpu")), progress=False,
-                      grad_norm_clip=10.0)
+                      grad_norm_clip=10.0, hooks=[head])
     trainer.train()
     torch.save({"state": model.state_dict(), "iteration": trainer.iteration,
+                "head": head.head_.state_dict(), "head_grad": head.head_.weight.grad,
                 "loss": trainer.last_losses["loss_reg"]}, Path(out) / f"rank{rank}.pt")
     torch.distributed.destroy_process_group()
 
@@ -189,6 +277,10 @@ def test_ddp_two_cpu_processes_agree(tmp_path):
     assert ranks[0]["loss"] != ranks[1]["loss"]  # each rank saw its own shard
     for name, value in ranks[0]["state"].items():
         assert torch.equal(value, ranks[1]["state"][name]), name
+    # the hook's module: the same weights and (averaged) gradients on both ranks
+    assert torch.equal(ranks[0]["head_grad"], ranks[1]["head_grad"])
+    for name, value in ranks[0]["head"].items():
+        assert torch.equal(value, ranks[1]["head"][name]), name
     saved = load_checkpoint(tmp_path / "ckpt" / "checkpoint_epoch_1.pth")
     assert len(saved["rng"]) == 2
     for name, value in saved["model_state"].items():

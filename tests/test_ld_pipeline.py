@@ -172,10 +172,21 @@ def test_saved_student_is_a_plain_detector(resumed_run):
     assert len(preds) == 2 and all(p["pred_boxes"].shape[1] == 7 for p in preds)
 
 
-def test_rerun_with_another_plan_is_refused(resumed_run, monkeypatch, capsys):
+def test_rerun_with_another_plan_or_config_is_refused_naming_the_keys(resumed_run, monkeypatch,
+                                                                     capsys):
+    """plan.json holds the resolved config's digest: neither another stage choice nor another
+    distillation setting continues these checkpoints, and the record stays the first run's."""
     monkeypatch.chdir(resumed_run["root"])
+    run = resumed_run["run"]
+    records = {name: (run / name).read_bytes() for name in ("plan.json", "config.yaml")}
     assert main(resumed_run["argv"] + ["--stage_ckpt", "1"]) == 2
-    assert "started with another stage plan" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "made with another configuration" in err and "options.stage_ckpt: null -> 1" in err
+    assert main(resumed_run["argv"] + ["--set", "LIDAR_DISTILL.DISTILL.ROI_PER_IMAGE", "8"]) == 2
+    err = capsys.readouterr().err
+    assert "config.LIDAR_DISTILL.DISTILL.ROI_PER_IMAGE: 16 -> 8" in err
+    assert {name: (run / name).read_bytes() for name in records} == records
+    assert json.loads(records["plan.json"])["options"]["stages"] == ["32", "16*"]
 
 
 def test_given_teacher_with_its_mode_and_pseudo_target(resumed_run, monkeypatch):

@@ -3,6 +3,7 @@ of ``st3d-ld run --preset tiny`` that a second call reuses without training."""
 from __future__ import annotations
 
 import json
+import shutil
 from dataclasses import replace
 from pathlib import Path
 from typing import Optional
@@ -72,7 +73,7 @@ def test_subset_split_lists_the_first_frames_once(tmp_path):
 def _data(tmp_path: Path, cross: bool = False) -> Data:
     target = tmp_path / ("target" if cross else "source")
     return Data(tmp_path / "source", target, "train_first8", "train_first4", "val_first2",
-                {"SOURCE_TRAIN": 8, "TARGET_TRAIN": 4, "VAL": 2}, "train_first8")
+                {"SOURCE_TRAIN": 8, "TARGET_TRAIN": 4, "VAL": 2}, "train_first8", "sim-digest")
 
 
 def test_step_configs_point_every_row_at_the_same_target(tmp_path):
@@ -106,20 +107,65 @@ def test_ld_gets_the_shared_source_model_and_one_epoch_count_per_stage(tmp_path)
         assert cfg.LIDAR_DISTILL.STAGE_EPOCHS == [7] + [3] * stages
 
 
-def test_a_step_definition_holds_only_the_frames_and_epochs_it_uses(tmp_path):
-    """More unlabelled target frames re-run the two self-training rows, nothing else."""
-    preset = load_run_preset("tiny")
-    run = run_module.RunContext(preset, tmp_path, None, 0, False, print)
-    data = _data(tmp_path)
-    more = replace(data, counts={**data.counts, "TARGET_TRAIN": 8})
-    before, after = (run_module.SettingRun(run, "kitti_16s", 0, d) for d in (data, more))
-    assert [step for step in run_module.STEPS
-            if before.definition(step) != after.definition(step)] == ["st3d", "ld_st3d"]
-    assert before.definition("source")["frames"] == {"SOURCE_TRAIN": 8}
+def _identities(tmp_path: Path, preset=None, data=None, configs=None, monkeypatch=None):
+    if configs is not None:
+        monkeypatch.setattr(run_module, "ST3D_CONFIGS", configs)
+    run = run_module.RunContext(preset or load_run_preset("tiny"), tmp_path, None, 0, False,
+                                print)
+    setting = run_module.SettingRun(run, "kitti_16s", 0, data or _data(tmp_path))
+    return {step: setting.identity(step) for step in run_module.STEPS}
+
+
+def _changed(before: dict, after: dict) -> list:
+    return [step for step in run_module.STEPS if before[step] != after[step]]
+
+
+def test_a_step_identity_changes_exactly_with_what_it_computes_from(tmp_path):
+    """More unlabelled target frames re-run the two self-training rows, a longer oracle only the
+    oracle, a distillation setting LD and what starts from it; the source model keeps its
+    identity through all of them."""
+    preset, data = load_run_preset("tiny"), _data(tmp_path)
+    before = _identities(tmp_path, preset, data)
+    assert before == _identities(tmp_path, preset, data)  # unchanged: never recomputed
+    more = replace(data, target_train="train_first8")
+    assert _changed(before, _identities(tmp_path, preset, more)) == ["st3d", "ld_st3d"]
     longer = replace(preset, epochs={**preset.epochs, "ORACLE": 3})
-    other = run_module.SettingRun(replace(run, preset=longer), "kitti_16s", 0, data)
-    assert [step for step in run_module.STEPS
-            if before.definition(step) != other.definition(step)] == ["oracle"]
+    assert _changed(before, _identities(tmp_path, longer, data)) == ["oracle"]
+    tuned = with_options(preset, overrides=["LIDAR_DISTILL.DISTILL.ROI_PER_IMAGE", "8"])
+    assert _changed(before, _identities(tmp_path, tuned, data)) == ["ld", "ld_st3d"]
+    bands = with_options(preset, overrides=["SELF_TRAIN.SCORE_THRESH", "[0.2]"])
+    assert _changed(before, _identities(tmp_path, bands, data)) == ["st3d", "ld_st3d"]
+    other_sim = replace(data, identity="another-sim-digest")
+    assert _changed(before, _identities(tmp_path, preset, other_sim)) == list(run_module.STEPS)
+    # where the data lies and where the output goes do not matter, only what they hold
+    moved = replace(data, source_root=tmp_path / "elsewhere", target_root=tmp_path / "elsewhere")
+    assert _identities(tmp_path / "out2", preset, moved) == before
+
+
+def test_editing_a_config_file_or_its_base_re_runs_the_steps_that_read_it(tmp_path,
+                                                                         monkeypatch):
+    configs = tmp_path / "configs"
+    shutil.copytree(run_module.ST3D_CONFIGS.parent, configs)
+    st3d = configs / "st3d"
+    before = _identities(tmp_path, configs=st3d, monkeypatch=monkeypatch)
+    ld = st3d / "ld.yaml"
+    ld.write_text(ld.read_text() + "\nLIDAR_DISTILL:\n    DISTILL: {FG_RATIO: 0.25}\n")
+    assert _changed(before, _identities(tmp_path, configs=st3d, monkeypatch=monkeypatch)) == [
+        "ld", "ld_st3d"]
+    ld.write_text(ld.read_text() + "# a comment changes nothing\n")
+    edited_ld = _identities(tmp_path, configs=st3d, monkeypatch=monkeypatch)
+    assert edited_ld == _identities(tmp_path, configs=st3d, monkeypatch=monkeypatch)
+    # the base of every step config: its target block reaches the steps evaluated on the
+    # target and the self-trained ones only (source_val reads the source split), its
+    # OPTIMIZATION the source model and so, through it, every step
+    base = st3d / "base.yaml"
+    text = base.read_text()
+    base.write_text(text.replace("              ROT_PROB: 0.8", "              ROT_PROB: 0.7"))
+    target = _identities(tmp_path, configs=st3d, monkeypatch=monkeypatch)
+    assert _changed(edited_ld, target) == ["direct", "st3d", "ld_st3d", "oracle"]
+    base.write_text(text + "\nOPTIMIZATION:\n    LR: 0.002\n")
+    after = _identities(tmp_path, configs=st3d, monkeypatch=monkeypatch)
+    assert _changed(edited_ld, after) == list(run_module.STEPS)
 
 
 def _summary(setting: str, aps: dict, bev_shift: Optional[dict] = None) -> dict:
@@ -180,13 +226,18 @@ def test_tiny_run_end_to_end_then_resumed_without_training(tmp_path, tiny_sim_da
         assert all(0.0 <= v <= 100.0 for v in row["AP_BEV"] + row["AP_3D"])
         assert row["wall_s"][0] > 0 and row["cpu_s"][0] > 0
     seed_dir = tmp_path / "out" / "tiny" / "kitti_16s" / "seed_0"
-    assert sorted(p.name for p in seed_dir.iterdir()) == sorted(ALL)
+    # the table's steps link to their content-addressed folders under OUTPUT/steps/
+    assert sorted(p.name for p in seed_dir.iterdir()) == sorted(["source"] + ALL)
+    steps = (tmp_path / "out" / "steps").resolve()
+    for step in ["source"] + ALL:
+        assert (seed_dir / step).is_symlink() and (seed_dir / step).resolve().parent == steps
+        assert (seed_dir / step).resolve().name.startswith(f"{step}-")
+        assert json.loads((seed_dir / step / "definition.json").read_text())["step"] == step
     by_method = {row["method"]: row for row in rows}
     ld = json.loads((seed_dir / "ld" / "result.json").read_text())
     # LD's stage-0 row is the source model on the pseudo target: the direct transfer's number
     assert ld["stages"][0]["ap"]["AP_3D"] == pytest.approx(by_method["direct"]["AP_3D"][0])
-    assert (tmp_path / "out" / "tiny" / "source_kitti_like" / "seed_0" / "source" /
-            "result.json").is_file()
+    assert (seed_dir / "source" / "result.json").is_file()
     table = (tmp_path / "out" / "tiny" / "summary.txt").read_text()
     for label in ("source model on source val", "direct transfer", "ST3D", "LD", "LD + ST3D",
                   "oracle (target labels)"):
@@ -195,6 +246,7 @@ def test_tiny_run_end_to_end_then_resumed_without_training(tmp_path, tiny_sim_da
     def no_training(*args, **kwargs):
         raise AssertionError("a finished step was computed again")
 
+    real_progressive = run_module.run_progressive
     for name in ("train_detector", "self_train", "run_progressive", "evaluate_on_target"):
         monkeypatch.setattr(run_module, name, no_training)
     assert main(command) == 0
@@ -202,8 +254,17 @@ def test_tiny_run_end_to_end_then_resumed_without_training(tmp_path, tiny_sim_da
     assert second.count("done earlier") == 7  # the source model and the six rows
     assert (tmp_path / "out" / "tiny" / "summary.txt").read_text() == table
 
+    # a longer oracle re-runs the oracle alone, in a new folder, and says why
+    old_oracle = (seed_dir / "oracle").resolve()
+    monkeypatch.setattr(run_module, "run_progressive", real_progressive)
     changed = replace(load_run_preset("tiny"), epochs={
-        "SOURCE": 2, "LD_STAGE": 1, "SELF_TRAIN": 1, "ORACLE": 1})
-    with pytest.raises(InputError, match="made with another definition"):
-        run_preset(changed, tmp_path / "out", tiny_sim_data, workers=0, progress=False,
-                   announce=lambda line: None)
+        "SOURCE": 1, "LD_STAGE": 1, "SELF_TRAIN": 1, "ORACLE": 2})
+    lines = []
+    run_preset(changed, tmp_path / "out", tiny_sim_data, workers=0, progress=False,
+               announce=lines.append)
+    log = "\n".join(lines)
+    assert log.count("done earlier") == 6
+    assert "oracle (target labels): train with the 16* pseudo target's labels" in log
+    assert "changed since the earlier result: config.LIDAR_DISTILL.STAGE_EPOCHS: [1, 1] -> " \
+        "[1, 2]" in log
+    assert (seed_dir / "oracle").resolve() != old_oracle and (old_oracle / "result.json").is_file()

@@ -94,3 +94,11 @@ def test_st3d_end_to_end_on_the_tiny_preset_and_resume(workdir, monkeypatch, cap
     stamps = {p.name: p.stat().st_mtime_ns for p in (st / "ps_label").iterdir()}
     assert main(command) == 0  # a rerun resumes: nothing is trained or labelled again
     assert {p.name: p.stat().st_mtime_ns for p in (st / "ps_label").iterdir()} == stamps
+    # the banks were made with these bands: a resume with others is refused, the key named
+    other = tiny_st3d_command(
+        "tiny", "SELF_TRAIN.SCORE_THRESH", "[0.3]", "SELF_TRAIN.NEG_THRESH", "[0.01]",
+        "SELF_TRAIN.UPDATE_PSEUDO_LABEL_INTERVAL", "1", "SELF_TRAIN.OPTIMIZATION.NUM_EPOCHS", "2")
+    capsys.readouterr()
+    assert main(other) == 2
+    assert "config.SELF_TRAIN.SCORE_THRESH: [0.05] -> [0.3]" in capsys.readouterr().err
+    assert {p.name: p.stat().st_mtime_ns for p in (st / "ps_label").iterdir()} == stamps

@@ -82,3 +82,22 @@ def test_size_normalisation_grows_the_box_keeps_its_bottom_and_stretches_its_poi
     assert points_in_boxes_np(moved, state.boxes[:, :7]).all()
     np.testing.assert_array_equal(state.points[200], far[0])
     assert state.record.entries[0]["name"] == "normalize_object_size"
+
+
+def test_curriculum_widens_a_single_number_range_as_the_augmentor_reads_it():
+    from st3d_plugin.selftrain.curriculum import scale_augmentations
+
+    entry = {"NAME": "random_world_rotation", "WORLD_ROT_ANGLE": 0.5}
+    assert scale_augmentations([entry], 2.0)[0]["WORLD_ROT_ANGLE"] == [-1.0, 1.0]
+
+
+def test_a_bad_target_config_value_is_named_as_the_targets(tmp_path):
+    from st3d_plugin.selftrain.target_dataset import build_target
+
+    root = make_layout(tmp_path / "target", num_frames=2, seed=0)
+    cfg = tiny_config().DATA_CONFIG
+    cfg.DATA_PATH = str(root)
+    cfg.DATA_AUGMENTOR.AUG_CONFIG_LIST = [{"NAME": "random_world_flip",
+                                           "ALONG_AXIS_LIST": ["z"]}]
+    with pytest.raises(InputError, match=r"DATA_CONFIG_TAR\.DATA_AUGMENTOR"):
+        build_target(cfg, ["Car"], 1, 0, 0)

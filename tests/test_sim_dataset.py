@@ -16,6 +16,7 @@ from st3d_plugin.cli.main import main
 from st3d_plugin.formats.kitti import boxes_camera_to_lidar, read_calib, read_label
 from st3d_plugin.formats.kitti import fov_mask
 from st3d_plugin.sim.camera import Camera
+from st3d_plugin.sim import dataset
 from st3d_plugin.sim.dataset import frame_scene, render
 from st3d_plugin.sim.kitti_writer import read_ring
 from st3d_plugin.sim.lidar import sensor_from_profile
@@ -140,6 +141,70 @@ def test_workers_and_resume_give_the_same_bytes(kitti_root, tmp_path, capsys):
     assert _files(root) == _files(kitti_root)
 
 
+def _break_frame(monkeypatch, bad: int) -> None:
+    """Frame ``bad`` raises in ``render`` (also in forked workers); the others render as usual."""
+    original = dataset.render
+
+    def render_or_fail(scene, sensor, seed, index, *args, **kwargs):
+        if index == bad:
+            raise RuntimeError(f"ray cast diverged in frame {index}")
+        return original(scene, sensor, seed, index, *args, **kwargs)
+
+    monkeypatch.setattr(dataset, "render", render_or_fail)
+
+
+@pytest.mark.parametrize("workers", ["1", "2"])
+def test_a_failing_frame_leaves_the_others_done_listed_and_resumable(kitti_root, tmp_path,
+                                                                     capsys, monkeypatch,
+                                                                     workers):
+    root = tmp_path / "broken"
+    _break_frame(monkeypatch, 2)
+    assert _simulate(root, "--workers", workers) == 3
+    out, err = capsys.readouterr()
+    assert "3 frames made, 0 reused, 1 failed" in out
+    assert "1 of 4 frames failed" in err
+    assert "frame 000002: RuntimeError: ray cast diverged in frame 2" in err
+    made = {p.name for p in (root / "training" / "velodyne").glob("*.bin")}
+    assert made == {"000000.bin", "000001.bin", "000003.bin"}
+    assert not (root / "ImageSets").exists()  # the completion marker: not a finished dataset
+    monkeypatch.undo()
+    assert _simulate(root) == 0
+    assert "1 frames made, 3 reused" in capsys.readouterr().out
+    assert _files(root) == _files(kitti_root)
+
+
+def test_fail_fast_stops_at_the_failing_frame(tmp_path, monkeypatch):
+    root = tmp_path / "broken"
+    _break_frame(monkeypatch, 1)
+    with pytest.raises(RuntimeError, match="ray cast diverged in frame 1"):
+        _simulate(root, "--fail-fast")
+    assert [p.name for p in (root / "training" / "velodyne").glob("*.bin")] == ["000000.bin"]
+    assert not (root / "ImageSets").exists()
+
+
+def test_a_rerun_that_fails_removes_stale_split_files(kitti_root, tmp_path, monkeypatch, capsys):
+    root = tmp_path / "copy"
+    assert _simulate(root) == 0
+    (root / "training" / "label_2" / "000003.txt").unlink()
+    _break_frame(monkeypatch, 3)
+    assert _simulate(root) == 3
+    assert not (root / "ImageSets" / "train.txt").exists()
+    assert "frame 000003: RuntimeError" in capsys.readouterr().err
+
+
+def test_a_preset_with_a_failing_frame_is_not_marked_usable(tmp_path, monkeypatch, capsys):
+    argv = ["simulate", "--preset", "kitti_like", "--size", "tiny", "--data-dir", str(tmp_path),
+            "--quiet"]
+    _break_frame(monkeypatch, 4)
+    assert main(argv) == 3
+    assert "frame 000004: RuntimeError" in capsys.readouterr().err
+    root = tmp_path / "kitti_like" / "tiny"
+    assert not (root / "manifest.json").exists()
+    assert len(list((root / "source" / "training" / "velodyne").glob("*.bin"))) == 5
+    monkeypatch.undo()
+    assert main(argv) == 0 and (root / "manifest.json").is_file()
+
+
 @pytest.fixture(scope="module")
 def full_sweeps(tmp_path_factory) -> dict:
     base = tmp_path_factory.mktemp("full")
@@ -230,6 +295,7 @@ def test_one_scene_several_sensors_same_labels():
     (["--sensor", "vlp16", "--frames", "1", "--output", "X", "--size", "tiny"], "--preset only"),
     (["--preview", "X"], "--preview needs --sensor"),
     (["--preview", "X", "--sensor", "vlp16", "--frames", "2"], "cannot be combined"),
+    (["--preset", "kitti_like", "--fail-fast"], "--fail-fast applies to"),
 ])
 def test_bad_arguments(tmp_path, capsys, argv, message):
     argv = [str(tmp_path / a) if a == "X" else a for a in argv]

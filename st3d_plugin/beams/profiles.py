@@ -12,8 +12,9 @@ from typing import Any, Dict, Tuple, Union
 
 from st3d_plugin.config import read_yaml_mapping
 from st3d_plugin.errors import InputError
+from st3d_plugin.resources import config_dir
 
-SENSOR_DIR = Path(__file__).resolve().parents[2] / "configs" / "sensors"
+SENSOR_DIR = config_dir("sensors")
 REQUIRED_KEYS = ("NAME", "BEAMS", "VFOV_DEG", "POINTS_PER_BEAM")
 OPTIONAL_KEYS = ("DESCRIPTION", "SIMULATION")
 

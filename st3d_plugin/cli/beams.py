@@ -15,13 +15,14 @@ from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 
+from st3d_plugin.batch import report, run_items
 from st3d_plugin.beams.downsample import downsample_mask, frame_seed
 from st3d_plugin.beams.labelling import label_beams
 from st3d_plugin.beams.plan import Stage, parse_mode, plan_stages
 from st3d_plugin.beams.pointio import FORMATS, point_format, read_points, write_points
 from st3d_plugin.beams.profiles import available_profiles, load_profile
 from st3d_plugin.beams.sensor_labeller import SensorLabeller
-from st3d_plugin.beams.stats import aggregate, scan_stats
+from st3d_plugin.beams.stats import ScanStats, aggregate, scan_stats
 from st3d_plugin.errors import InputError
 from st3d_plugin.fileio import atomic_write_bytes, atomic_write_text
 
@@ -29,6 +30,9 @@ DEFAULT_BEAMS = {"kitti": 64, "nuscenes": 32}
 EGO_RANGE_M = {"kitti": 0.0, "nuscenes": 3.0}  # nuScenes sweeps hold returns from the ego car
 SUFFIX = {"kitti": ".bin", "nuscenes": ".pcd.bin"}
 MANIFEST = "beams_manifest.json"
+# what a downsample run records of its progress, beside its parameters: a rerun compares the
+# parameters only. "complete" is true only once every input has its output.
+MANIFEST_STATUS_KEYS = ("complete", "frames", "failed")
 
 
 def _ring(points: np.ndarray, fmt: str) -> Optional[np.ndarray]:
@@ -66,6 +70,24 @@ def _sensor_labeller(files: List[Tuple[Path, Path]], beams: int,
     first, rel = files[0]
     return SensorLabeller(beams, args.method, reference=partial(read_points, first, args.format),
                           reference_name=rel.as_posix(), seed=args.seed)
+
+
+def _fit_reference(labeller: SensorLabeller) -> None:
+    """Fit the folder's beam model now: a bad reference scan would fail every frame, so it stops
+    the command (exit 2) instead of being listed once per frame."""
+    try:
+        labeller.fit()
+    except InputError as exc:
+        raise InputError(f"{exc} (the first scan, on which the beam model of every scan is "
+                         "fitted: fix or remove it, or label each scan alone with --method "
+                         "kmeans)") from exc
+
+
+def _add_batch(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--fail-fast", action="store_true",
+                        help="stop at the first bad input with its error (exit 2); by default "
+                             "every good input is done, the bad ones are listed at the end and "
+                             "the exit code is 3")
 
 
 KITTI_LINKED = ("ImageSets", "training/calib", "training/label_2", "training/image_2",
@@ -109,24 +131,36 @@ def cmd_label(args: argparse.Namespace) -> int:
     return 0
 
 
+def _stats_one(path: Path, fmt: str, min_range: float, labeller: SensorLabeller,
+               seed: int) -> ScanStats:
+    """One scan's beam statistics, beyond ``min_range`` (the ego car's returns dropped)."""
+    points = read_points(path, fmt)
+    points = points[np.hypot(points[:, 0], points[:, 1]) > min_range]
+    labels = labeller.labels(points, ring=_ring(points, fmt), seed=seed, source=str(path))
+    return scan_stats(points, labels, str(path))
+
+
 def cmd_stats(args: argparse.Namespace) -> int:
     min_range = EGO_RANGE_M[args.format] if args.min_range is None else args.min_range
-    per_frame = []
     files = _scan_files(args.paths, args.format)
     labeller = _sensor_labeller(files, _beams(args), args)
-    for path, _ in files:
-        points = read_points(path, args.format)
-        points = points[np.hypot(points[:, 0], points[:, 1]) > min_range]
-        labels = labeller.labels(points, ring=_ring(points, args.format), seed=args.seed,
-                                 source=str(path))
-        per_frame.append(scan_stats(points, labels, str(path)))
-    result = {**aggregate(per_frame), "method": args.method, "min_range_m": min_range}
+    _fit_reference(labeller)
+    measure = partial(_stats_one, fmt=args.format, min_range=min_range, labeller=labeller,
+                      seed=args.seed)
+    batch = run_items(measure, [path for path, _ in files], [str(path) for path, _ in files],
+                      fail_fast=args.fail_fast)
+    if not batch.done:
+        return report(batch, "scans", "no scan could be measured")
+    result = {**aggregate(v for v in batch.values if v is not None), "method": args.method,
+              "min_range_m": min_range}
+    if not batch.ok:  # measured on the good scans only: say so in the result itself
+        result["failed"] = {f.item: f.reason for f in batch.failures}
     if args.json:
         print(json.dumps(result))
     else:
         for key, value in result.items():
-            print(f"{key}: {value}")
-    return 0
+            print(f"{key}: {len(value) if key == 'failed' else value}")  # listed on stderr
+    return report(batch, "scans", "the statistics above are of the other scans")
 
 
 def _stage(args: argparse.Namespace) -> Tuple[Stage, int]:
@@ -176,6 +210,10 @@ def _manifest(args: argparse.Namespace, stage: Stage, beams: int,
             "labelling": labeller.describe()}
 
 
+def _write_manifest(path: Path, manifest: dict) -> None:
+    atomic_write_text(path, json.dumps(manifest, indent=2) + "\n")
+
+
 def cmd_downsample(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
@@ -190,6 +228,7 @@ def cmd_downsample(args: argparse.Namespace) -> int:
             previous = json.loads(manifest_path.read_text())
         except json.JSONDecodeError as exc:
             raise InputError(f"{manifest_path}: unreadable manifest ({exc}); pass --overwrite")
+        previous = {k: v for k, v in previous.items() if k not in MANIFEST_STATUS_KEYS}
         if previous != manifest:
             changed = sorted(k for k in set(previous) | set(manifest)
                              if previous.get(k) != manifest.get(k))
@@ -202,34 +241,34 @@ def cmd_downsample(args: argparse.Namespace) -> int:
     if args.overwrite:  # old frames go first, so an interrupted rerun never mixes parameters
         for out in outputs:
             out.unlink(missing_ok=True)
-    atomic_write_text(manifest_path, json.dumps(manifest, indent=2) + "\n")
-    jobs, skipped = [], 0
+    # not complete until the end: an interrupted or failed run never looks finished
+    _write_manifest(manifest_path, {**manifest, "complete": False})
+    jobs, names, rels, skipped = [], [], [], 0
     for (src, rel), out in zip(files, outputs):
         if out.is_file():
             skipped += 1
             continue
         jobs.append((str(src), str(out), args.format, stage, frame_seed(rel.as_posix(), args.seed)))
+        names.append(str(src))
+        rels.append(rel.as_posix())
     bar = tqdm(total=len(jobs), desc=f"downsample {stage.name}", unit="frame", file=sys.stderr,
                disable=args.quiet)
     if jobs:
-        labeller.fit()  # once here, then shipped to every worker
-    refitted = 0
-    if args.workers > 1 and len(jobs) > 1:
-        from multiprocessing import get_context
-
-        with get_context("spawn").Pool(min(args.workers, len(jobs)), initializer=_init_worker,
-                                       initargs=(labeller,)) as pool:
-            for refit in pool.imap_unordered(_downsample_one, jobs):
-                refitted += refit
-                bar.update()
-    else:
-        _init_worker(labeller)
-        for job in jobs:
-            refitted += _downsample_one(job)
-            bar.update()
-    bar.close()
-    print(f"{dst}: {len(jobs)} frames written, {skipped} already done ({stage.name} from {beams} "
-          "beams)")
+        _fit_reference(labeller)  # once here, then shipped to every worker
+    try:
+        batch = run_items(_downsample_one, jobs, names, fail_fast=args.fail_fast,
+                          workers=args.workers, initializer=_init_worker, initargs=(labeller,),
+                          on_done=bar.update)
+    finally:
+        bar.close()
+    refitted = sum(bool(v) for v in batch.values)
+    rel_of = dict(zip(names, rels))
+    failed = {rel_of[f.item]: f.reason for f in batch.failures}
+    _write_manifest(manifest_path, {**manifest, "complete": not failed,
+                                    "frames": len(files) - len(failed), "failed": failed})
+    print(f"{dst}: {batch.done} frames written, {skipped} already done"
+          + (f", {len(failed)} failed" if failed else "")
+          + f" ({stage.name} from {beams} beams)")
     src_root = Path(args.src)
     if (src_root / "training" / "velodyne").is_dir() and not args.no_links:
         linked = _link_kitti_root(src_root, dst)
@@ -240,7 +279,9 @@ def cmd_downsample(args: argparse.Namespace) -> int:
         print(f"{dst}: {refitted} frames were not covered by the beam model of "
               f"{labeller.reference_name} (another sensor or mounting?) and were labelled by a "
               "fit of their own")
-    return 0
+    return report(batch, "frames", f"{dst} is incomplete ({MANIFEST} lists the failed frames): "
+                                   "fix or remove them and rerun, which makes only the missing "
+                                   "frames")
 
 
 def cmd_preview(args: argparse.Namespace) -> int:
@@ -290,6 +331,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                    help="drop points nearer than this horizontal range (default: 3 m nuscenes "
                         "ego returns, 0 kitti)")
     p.add_argument("--json", action="store_true")
+    _add_batch(p)
     p.set_defaults(func=cmd_stats)
 
     p = sub.add_parser("downsample", help="write pseudo low-beam scans (resumable)")
@@ -306,6 +348,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                    help="for a KITTI root SRC, do not link its ImageSets, calib, labels, images, "
                         "planes and pcdet info files into DST")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_batch(p)
     p.set_defaults(func=cmd_downsample)
 
     p = sub.add_parser("preview", help="PNG: zenith histogram and original vs pseudo scan")

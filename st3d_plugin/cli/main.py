@@ -10,7 +10,9 @@ import importlib
 import sys
 from typing import Optional, Sequence
 
-from st3d_plugin.errors import InputError
+from st3d_plugin.errors import InputError, NonFiniteLossError
+
+EXIT_DIVERGED = 4  # a training run stopped on a non-finite loss (2: bad input, 3: some items failed)
 
 COMMAND_GROUPS = (
     "beams",
@@ -41,6 +43,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     except InputError as exc:
         print(f"st3d-ld: error: {exc}", file=sys.stderr)
         return 2
+    except NonFiniteLossError as exc:
+        print(f"st3d-ld: error: {exc}; lower the LR or set OPTIMIZATION.GRAD_NORM_CLIP",
+              file=sys.stderr)
+        return EXIT_DIVERGED
     except KeyboardInterrupt:
         print("st3d-ld: interrupted; finished outputs are kept, rerun to resume", file=sys.stderr)
         return 130

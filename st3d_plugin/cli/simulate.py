@@ -3,12 +3,16 @@
 Either one sensor (``--sensor PROFILE --frames N --output DIR``), a named preset
 (``--preset NAME --size tiny|small|default|benchmark``) into the preset cache, or a picture of one
 scene per sensor (``--preview DIR --sensor A,B``). See docs/simulator.md.
+
+A frame whose generation fails does not stop the others: every other frame is written, the bad
+ones are listed at the end and the exit code is 3 (``--fail-fast``: stop at the first).
 """
 from __future__ import annotations
 
 import argparse
 from pathlib import Path
 
+from st3d_plugin.batch import ItemsFailed, report
 from st3d_plugin.errors import InputError
 from st3d_plugin.sim.dataset import CROPS, frame_scene, generate, render, train_val_splits
 from st3d_plugin.sim.lidar import sensor_from_profile
@@ -44,8 +48,14 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         if args.sensor or args.frames is not None or args.output or args.crop != "camera":
             raise InputError("--preset cannot be combined with --sensor, --frames, --output or "
                              "--crop (the preset file sets its crop)")
-        roots = ensure_preset(args.preset, args.size, args.data_dir, workers=args.workers,
-                              progress=not args.quiet)
+        if args.fail_fast:
+            raise InputError("--fail-fast applies to --sensor/--frames/--output runs only")
+        try:
+            roots = ensure_preset(args.preset, args.size, args.data_dir, workers=args.workers,
+                                  progress=not args.quiet)
+        except ItemsFailed as exc:  # the preset's manifest is not written: it is not usable yet
+            return report(exc.result, exc.what, f"preset {args.preset!r} is incomplete: rerun "
+                                                "to make the missing frames")
         for domain, root in roots.items():
             print(f"{domain}: {root}")
         return 0
@@ -54,8 +64,15 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     if not args.sensor or args.frames is None or not args.output:
         raise InputError("give --preset NAME, or all of --sensor, --frames and --output")
     splits = train_val_splits(args.frames, args.val_fraction)
-    made = generate(args.output, args.sensor, splits, args.seed, workers=args.workers,
-                    crop=args.crop, progress=not args.quiet)
+    try:
+        made = generate(args.output, args.sensor, splits, args.seed, workers=args.workers,
+                        crop=args.crop, progress=not args.quiet, fail_fast=args.fail_fast)
+    except ItemsFailed as exc:
+        batch = exc.result
+        print(f"{args.output}: {batch.done} frames made, {args.frames - len(batch.names)} "
+              f"reused, {len(batch.failures)} failed")
+        return report(batch, exc.what, f"{args.output} is incomplete (no ImageSets): rerun to "
+                                       "make the missing frames")
     print(f"{args.output}: {len(made)} frames made, {args.frames - len(made)} reused")
     return 0
 
@@ -80,4 +97,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                         "--seed) for each sensor in --sensor A,B,...")
     p.add_argument("--frame-index", type=int, default=0, help="frame shown by --preview")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--fail-fast", action="store_true",
+                   help="stop at the first frame whose generation fails, with its error; by "
+                        "default every other frame is made, the failed ones are listed at the "
+                        "end and the exit code is 3")
     p.set_defaults(func=cmd_simulate)

@@ -2,9 +2,10 @@
 
 Output as OpenPCDet: ``output/<config stem>/<extra_tag>/`` with ``ckpt/checkpoint_epoch_N.pth``,
 ``tensorboard/``, ``log_train_<time>.txt`` and the resolved ``config.yaml``. Rerunning the same
-command resumes from the newest checkpoint. ``--ckpt`` gives starting weights (a training
-checkpoint or a plain state dict). ``--pretrain`` picks the pretraining (default: the config's
-PRETRAIN_METHOD, else ``source``). A config with SELF_TRAIN then self-trains on its
+command resumes from the newest checkpoint: an epoch's, or ``ckpt/latest_model.pth``, written
+every ``--ckpt_save_interval_minutes`` inside an epoch. ``--ckpt`` gives starting weights (a
+training checkpoint or a plain state dict). ``--pretrain`` picks the pretraining (default: the
+config's PRETRAIN_METHOD, else ``source``). A config with SELF_TRAIN then self-trains on its
 DATA_CONFIG_TAR from the pretrained model (or from ``--ckpt``, skipping the pretraining), under
 ``<output>/self_train/``. Multi-process: ``torchrun --nproc_per_node N -m
 st3d_plugin.cli.main train --launcher pytorch ...`` (gloo on CPU, nccl on CUDA).
@@ -14,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import time
 from pathlib import Path
 from typing import Any
@@ -64,6 +66,14 @@ def setup_logging(log_file: Path, is_main: bool) -> logging.Logger:
     return logger
 
 
+def minutes(text: str) -> float:
+    """An argparse type: a number of minutes >= 0 (fractions allowed)."""
+    value = float(text)
+    if not (math.isfinite(value) and value >= 0):
+        raise argparse.ArgumentTypeError(f"{text!r} should be a number of minutes >= 0")
+    return value
+
+
 def cmd_train(args: argparse.Namespace) -> int:
     cfg = read_config(args)
     from st3d_plugin.engine.distributed import init_distributed, shutdown_distributed
@@ -86,7 +96,8 @@ def cmd_train(args: argparse.Namespace) -> int:
                                         epochs=args.epochs, workers=args.workers,
                                         seed=args.seed, init_ckpt=args.ckpt,
                                         max_ckpt_save_num=args.max_ckpt_save_num,
-                                        stage_ckpt=args.stage_ckpt))
+                                        stage_ckpt=args.stage_ckpt,
+                                        ckpt_save_interval_minutes=args.ckpt_save_interval_minutes))
             pretrained, message = result.checkpoint, result.message
         if self_training:
             from st3d_plugin.selftrain.loop import self_train
@@ -95,7 +106,8 @@ def cmd_train(args: argparse.Namespace) -> int:
                 print(message)
             adapted = self_train(cfg, pretrained, output_dir / "self_train", context,
                                  batch_size=args.batch_size, workers=args.workers,
-                                 seed=args.seed, max_ckpt_save_num=args.max_ckpt_save_num)
+                                 seed=args.seed, max_ckpt_save_num=args.max_ckpt_save_num,
+                                 ckpt_save_interval_minutes=args.ckpt_save_interval_minutes)
             message = f"self-training done; final model {adapted.checkpoint}"
     finally:
         shutdown_distributed()
@@ -115,6 +127,11 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--seed", type=int, default=666)
     parser.add_argument("--max_ckpt_save_num", type=int, default=30,
                         help="keep this many newest epoch checkpoints")
+    parser.add_argument("--ckpt_save_interval_minutes", type=minutes, default=5.0,
+                        metavar="MINUTES",
+                        help="inside an epoch, write ckpt/latest_model.pth this often, so a kill "
+                        "loses at most that much (default 5, OpenPCDet's 300 s; 0: off; "
+                        "fractions allowed); every stage and the self-training use it")
     parser.add_argument("--pretrain", default=None, metavar="NAME",
                         help="pretraining method (default: the config's PRETRAIN_METHOD, else "
                         "source): source, sn (object-size normalisation, "

@@ -21,6 +21,9 @@ from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
+from st3d_plugin.config import KeyTable, resolve_keys
+from st3d_plugin.data.config_checks import (integer, interval, named_entries, names, number,
+                                            numbers_list, resolve_entry)
 from st3d_plugin.errors import InputError
 from st3d_plugin.ops.box_np import boxes_to_corners_np, points_in_boxes_np
 
@@ -260,7 +263,7 @@ def _move_objects(state: AugState, moved: np.ndarray, new: np.ndarray, name: str
 
 def _object_scaling(state: AugState, cfg: Mapping[str, Any], rng: np.random.Generator,
                     intensity: float) -> None:
-    tries = int(cfg.get("NUM_TRY", 50))
+    tries = cfg["NUM_TRY"]
     scales = rng.uniform(*_range(cfg, "SCALE_UNIFORM_NOISE", 1.0, intensity),
                          size=(len(state.boxes), tries))
     candidates = np.repeat(state.boxes[:, None, :7], tries, axis=1)
@@ -271,8 +274,8 @@ def _object_scaling(state: AugState, cfg: Mapping[str, Any], rng: np.random.Gene
 
 def _object_rotation(state: AugState, cfg: Mapping[str, Any], rng: np.random.Generator,
                      intensity: float) -> None:
-    tries = int(cfg.get("NUM_TRY", 50))
-    chosen = rng.random(len(state.boxes)) < float(cfg["ROT_PROB"])
+    tries = cfg["NUM_TRY"]
+    chosen = rng.random(len(state.boxes)) < cfg["ROT_PROB"]
     noise = rng.uniform(*_range(cfg, "ROT_UNIFORM_NOISE", 0.0, intensity),
                         size=(len(state.boxes), tries))
     candidates = np.repeat(state.boxes[:, None, :7], tries, axis=1)
@@ -297,18 +300,27 @@ def _normalize_object_size(state: AugState, cfg: Mapping[str, Any], rng: np.rand
 @dataclass(frozen=True)
 class OpSpec:
     func: Callable[[AugState, Mapping[str, Any], np.random.Generator, float], None]
-    required: Tuple[str, ...]
-    optional: Tuple[str, ...] = ()
+    keys: KeyTable  # the op's keys, types and ranges; the op sees them with defaults filled in
 
+
+# radians: a bound that a range written in degrees by mistake (45, 180) does not pass
+_ANGLE = {"low": -2 * np.pi, "high": 2 * np.pi, "note": "(radians)"}
+_NUM_TRY = integer(50, low=1, note="(candidate poses per box)")
 
 OPS: Dict[str, OpSpec] = {
-    "random_world_flip": OpSpec(_world_flip, ("ALONG_AXIS_LIST",)),
-    "random_world_rotation": OpSpec(_world_rotation, ("WORLD_ROT_ANGLE",)),
-    "random_world_scaling": OpSpec(_world_scaling, ("WORLD_SCALE_RANGE",)),
-    "random_object_scaling": OpSpec(_object_scaling, ("SCALE_UNIFORM_NOISE",), ("NUM_TRY",)),
-    "random_object_rotation": OpSpec(_object_rotation, ("ROT_UNIFORM_NOISE", "ROT_PROB"),
-                                     ("NUM_TRY",)),
-    "normalize_object_size": OpSpec(_normalize_object_size, ("SIZE_RES",)),
+    "random_world_flip": OpSpec(_world_flip, {
+        "ALONG_AXIS_LIST": names(choices=("x", "y"), what="axes")}),
+    "random_world_rotation": OpSpec(_world_rotation, {
+        "WORLD_ROT_ANGLE": interval(symmetric=True, **_ANGLE)}),
+    "random_world_scaling": OpSpec(_world_scaling, {
+        "WORLD_SCALE_RANGE": interval(low=0, low_open=True)}),
+    "random_object_scaling": OpSpec(_object_scaling, {
+        "SCALE_UNIFORM_NOISE": interval(low=0, low_open=True), "NUM_TRY": _NUM_TRY}),
+    "random_object_rotation": OpSpec(_object_rotation, {
+        "ROT_UNIFORM_NOISE": interval(symmetric=True, **_ANGLE),
+        "ROT_PROB": number(low=0, high=1), "NUM_TRY": _NUM_TRY}),
+    "normalize_object_size": OpSpec(_normalize_object_size, {
+        "SIZE_RES": numbers_list(3, note="[dl, dw, dh] in metres")}),
 }
 
 
@@ -316,62 +328,44 @@ OPS: Dict[str, OpSpec] = {
 # the augmentor only hands them on, checked for their place in the list
 SCENE_OPS = ("gt_sampling",)
 
-
-def _check_op(cfg: Mapping[str, Any], where: str) -> None:
-    name = cfg.get("NAME")
-    if name not in OPS:
-        raise InputError(f"{where}: unknown augmentation NAME={name!r}; known: "
-                         f"{sorted(set(OPS) | set(SCENE_OPS))}")
-    spec = OPS[name]
-    for key in cfg:
-        if key != "NAME" and key not in spec.required + spec.optional:
-            raise InputError(f"{where} ({name}): unknown key {key!r}; known: "
-                             f"{sorted(spec.required + spec.optional)}")
-    for key in spec.required:
-        if key not in cfg:
-            raise InputError(f"{where} ({name}): missing key {key!r}")
-    if name == "random_world_flip":
-        for axis in cfg["ALONG_AXIS_LIST"]:
-            if axis not in ("x", "y"):
-                raise InputError(f"{where} ({name}): ALONG_AXIS_LIST entry {axis!r} should be "
-                                 f"'x' or 'y'")
-    if name == "normalize_object_size":
-        res = cfg["SIZE_RES"]
-        if not isinstance(res, (list, tuple)) or len(res) != 3 or not all(
-                isinstance(v, (int, float)) and not isinstance(v, bool) for v in res):
-            raise InputError(f"{where} ({name}): SIZE_RES={res!r} should be three numbers "
-                             f"[dl, dw, dh] in metres")
+AUGMENTOR_KEYS: KeyTable = {
+    "AUG_CONFIG_LIST": named_entries("augmentation ops"),
+    "DISABLE_AUG_LIST": names((), what="op names"),
+}
 
 
 class DataAugmentor:
-    """The configured op queue (``DATA_AUGMENTOR``: AUG_CONFIG_LIST, DISABLE_AUG_LIST).
+    """The configured op queue (``DATA_AUGMENTOR``: AUG_CONFIG_LIST, DISABLE_AUG_LIST), every
+    op's keys checked against its table in :data:`OPS` here, in the main process.
 
     ``scene_ops`` holds the enabled :data:`SCENE_OPS` entries as (where, cfg) for the dataset; a
     disabled one is not checked, as OpenPCDet skips it (ST3D's target configs disable a
-    gt_sampling whose database belongs to the source)."""
+    gt_sampling whose database belongs to the source). ``where`` is the block's dotted key (with
+    its file when the caller knows it) for the InputErrors."""
 
-    def __init__(self, augmentor_cfg: Optional[Mapping[str, Any]]):
-        augmentor_cfg = augmentor_cfg or {}
-        for key in augmentor_cfg:
-            if key not in ("AUG_CONFIG_LIST", "DISABLE_AUG_LIST"):
-                raise InputError(f"DATA_AUGMENTOR: unknown key {key!r}; known: "
-                                 f"['AUG_CONFIG_LIST', 'DISABLE_AUG_LIST']")
-        disabled = set(augmentor_cfg.get("DISABLE_AUG_LIST") or ())
+    def __init__(self, augmentor_cfg: Optional[Mapping[str, Any]],
+                 where: str = "DATA_AUGMENTOR"):
+        block = resolve_keys(augmentor_cfg, AUGMENTOR_KEYS, where)
+        disabled = set(block.DISABLE_AUG_LIST)
         self.ops: List[Mapping[str, Any]] = []
         self.scene_ops: List[Tuple[str, Mapping[str, Any]]] = []
-        for i, cfg in enumerate(augmentor_cfg.get("AUG_CONFIG_LIST") or ()):
-            where = f"DATA_AUGMENTOR.AUG_CONFIG_LIST[{i}]"
-            if cfg.get("NAME") in SCENE_OPS:
+        for i, cfg in enumerate(block.AUG_CONFIG_LIST):
+            entry_where = f"{where}.AUG_CONFIG_LIST[{i}]"
+            name = cfg["NAME"]
+            if name in SCENE_OPS:
                 if i != 0:
-                    raise InputError(f"{where}: {cfg['NAME']} should come first in "
+                    raise InputError(f"{entry_where}: {name} should come first in "
                                      f"AUG_CONFIG_LIST: it pastes objects into the raw scan, "
                                      f"before the camera crop and every other op")
-                if cfg["NAME"] not in disabled:
-                    self.scene_ops.append((where, cfg))
+                if name not in disabled:
+                    self.scene_ops.append((entry_where, cfg))
                 continue
-            _check_op(cfg, where)
-            if cfg["NAME"] not in disabled:
-                self.ops.append(cfg)
+            if name not in OPS:
+                raise InputError(f"{entry_where}: unknown augmentation NAME={name!r}; known: "
+                                 f"{sorted(set(OPS) | set(SCENE_OPS))}")
+            op_cfg = resolve_entry(cfg, OPS[name].keys, entry_where)
+            if name not in disabled:
+                self.ops.append(op_cfg)
 
     def __call__(self, points: np.ndarray, boxes: np.ndarray, movable: np.ndarray,
                  rng: np.random.Generator, intensity: float = 1.0) -> AugState:

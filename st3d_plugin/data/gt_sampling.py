@@ -24,104 +24,80 @@ from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
+from st3d_plugin.config import REQUIRED, KeyTable, resolve_keys
 from st3d_plugin.data.augmentation import bev_overlap
+from st3d_plugin.data.config_checks import (flag, integer, is_int, is_list, names,
+                                            numbers_list, resolve_entry)
 from st3d_plugin.data.gt_database import GtDatabase, load_database
 from st3d_plugin.errors import InputError
 from st3d_plugin.ops.box_np import points_in_boxes_np
 
 PathLike = Union[str, os.PathLike]
 
-REQUIRED = ("DB_INFO_PATH", "PREPARE", "SAMPLE_GROUPS", "NUM_POINT_FEATURES",
-            "REMOVE_EXTRA_WIDTH")
-OPTIONAL = ("DATABASE_WITH_FAKELIDAR", "LIMIT_WHOLE_SCENE", "USE_ROAD_PLANE")
-PREPARE_FILTERS = ("filter_by_min_points", "filter_by_difficulty")
-
 
 # ---- configuration --------------------------------------------------------------------------
+
+def _is_class_counts(values: Any) -> bool:
+    """['Car:15', ...]: a class name, a colon, a count >= 0."""
+    def one(value: Any) -> bool:
+        name, sep, count = value.partition(":") if isinstance(value, str) else ("", "", "")
+        return bool(sep and name.strip() and count.strip().isdigit())
+    return is_list(values) and all(map(one, values))
+
+
+def _class_counts(values: Sequence[str]) -> Tuple[Tuple[str, int], ...]:
+    """['Car:15', ...] -> (('Car', 15), ...), for values :func:`_is_class_counts` passed."""
+    return tuple((name.strip(), int(count)) for name, _, count in
+                 (value.partition(":") for value in values))
+
+
+_CLASS_COUNTS = "a list of 'Class:N' strings with N >= 0 (e.g. 'Car:15')"
+DIFFICULTIES = (-1, 0, 1, 2)
+
+# the entry's keys, types and ranges (OpenPCDet's names); what is not supported is refused here
+GT_SAMPLING_KEYS: KeyTable = {
+    "DB_INFO_PATH": names(nonempty=True, what="database info files "
+                                               "(e.g. [gt_database/dbinfos_train.json])"),
+    "PREPARE": (REQUIRED, lambda v: isinstance(v, Mapping), "a mapping of PREPARE filters"),
+    "SAMPLE_GROUPS": (REQUIRED, _is_class_counts, _CLASS_COUNTS),
+    "NUM_POINT_FEATURES": integer(low=3),
+    "REMOVE_EXTRA_WIDTH": numbers_list(3, low=0, note="[dx, dy, dz] in metres"),
+    "LIMIT_WHOLE_SCENE": flag(False),
+    "USE_ROAD_PLANE": (False, lambda v: v is False,
+                       "False: KITTI-layout roots here carry no road planes"),
+    "DATABASE_WITH_FAKELIDAR": (False, lambda v: v is False,
+                                "False: st3d-ld database stores LiDAR boxes, never fake-lidar "
+                                "ones"),
+}
+PREPARE_KEYS: KeyTable = {  # OpenPCDet's filters; N = 0 keeps the class unfiltered
+    "filter_by_min_points": ((), _is_class_counts, _CLASS_COUNTS),
+    "filter_by_difficulty": ((), lambda v: is_list(v) and all(is_int(d) and d in DIFFICULTIES
+                                                              for d in v),
+                             f"a list of difficulties to drop among {list(DIFFICULTIES)}"),
+}
+
 
 @dataclass(frozen=True)
 class GtSamplingConfig:
     db_info_paths: Tuple[str, ...]
-    prepare: Tuple[Tuple[str, Tuple[Any, ...]], ...]  # (filter, its values), in config order
+    min_points: Tuple[Tuple[str, int], ...]  # PREPARE.filter_by_min_points
+    drop_difficulties: Tuple[int, ...]  # PREPARE.filter_by_difficulty
     sample_groups: Tuple[Tuple[str, int], ...]
     num_point_features: int
     remove_extra_width: Tuple[float, float, float]
     limit_whole_scene: bool
 
 
-def _is_number(value: Any) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool)
-
-
-def _is_int(value: Any) -> bool:
-    return isinstance(value, int) and not isinstance(value, bool)
-
-
-def _name_counts(values: Any, where: str, key: str) -> Tuple[Tuple[str, int], ...]:
-    """['Car:15', ...] -> (('Car', 15), ...)."""
-    if not isinstance(values, (list, tuple)):
-        raise InputError(f"{where}: {key}={values!r} should be a list of 'Class:N' strings")
-    out = []
-    for value in values:
-        name, sep, count = str(value).partition(":") if isinstance(value, str) else ("", "", "")
-        if not sep or not name or not count.strip().isdigit():
-            raise InputError(f"{where}: {key} entry {value!r} should be 'Class:N' with N >= 0 "
-                             f"(e.g. 'Car:15')")
-        out.append((name.strip(), int(count)))
-    return tuple(out)
-
-
 def parse_config(cfg: Mapping[str, Any], where: str) -> GtSamplingConfig:
-    """Check a gt_sampling entry of AUG_CONFIG_LIST (keys, types, what is not supported)."""
-    where = f"{where} (gt_sampling)"
-    for key in cfg:
-        if key != "NAME" and key not in REQUIRED + OPTIONAL:
-            raise InputError(f"{where}: unknown key {key!r}; known: "
-                             f"{sorted(REQUIRED + OPTIONAL)}")
-    for key in REQUIRED:
-        if key not in cfg:
-            raise InputError(f"{where}: missing key {key!r}")
-    for key in OPTIONAL:
-        if key in cfg and not isinstance(cfg[key], bool):
-            raise InputError(f"{where}: {key}={cfg[key]!r} should be True or False")
-    if cfg.get("USE_ROAD_PLANE", False):
-        raise InputError(f"{where}: USE_ROAD_PLANE: True is not supported: KITTI-layout roots "
-                         f"here carry no road planes; set it to False")
-    if cfg.get("DATABASE_WITH_FAKELIDAR", False):
-        raise InputError(f"{where}: DATABASE_WITH_FAKELIDAR: True is not supported: st3d-ld "
-                         f"database stores LiDAR boxes, never fake-lidar ones; set it to False")
-    paths = cfg["DB_INFO_PATH"]
-    if not isinstance(paths, (list, tuple)) or not paths or \
-            not all(isinstance(p, str) and p for p in paths):
-        raise InputError(f"{where}: DB_INFO_PATH={paths!r} should be a list of database info "
-                         f"files (e.g. [gt_database/dbinfos_train.json])")
-    prepare = cfg["PREPARE"]
-    if not isinstance(prepare, Mapping):
-        raise InputError(f"{where}: PREPARE={prepare!r} should be a mapping of filters "
-                         f"{list(PREPARE_FILTERS)}")
-    filters: List[Tuple[str, Tuple[Any, ...]]] = []
-    for name, values in prepare.items():
-        if name == "filter_by_min_points":
-            filters.append((name, _name_counts(values, where, f"PREPARE.{name}")))
-        elif name == "filter_by_difficulty":
-            if not isinstance(values, (list, tuple)) or not all(_is_int(v) for v in values):
-                raise InputError(f"{where}: PREPARE.{name}={values!r} should be a list of "
-                                 f"difficulties to drop (-1, 0, 1, 2)")
-            filters.append((name, tuple(values)))
-        else:
-            raise InputError(f"{where}: unknown PREPARE filter {name!r}; known: "
-                             f"{list(PREPARE_FILTERS)}")
-    features = cfg["NUM_POINT_FEATURES"]
-    if not _is_int(features) or features < 3:
-        raise InputError(f"{where}: NUM_POINT_FEATURES={features!r} should be an integer >= 3")
-    width = cfg["REMOVE_EXTRA_WIDTH"]
-    if not isinstance(width, (list, tuple)) or len(width) != 3 or not all(map(_is_number, width)):
-        raise InputError(f"{where}: REMOVE_EXTRA_WIDTH={width!r} should be three numbers "
-                         f"[dx, dy, dz] in metres")
-    return GtSamplingConfig(tuple(paths), tuple(filters),
-                            _name_counts(cfg["SAMPLE_GROUPS"], where, "SAMPLE_GROUPS"),
-                            features, tuple(float(v) for v in width),
-                            bool(cfg.get("LIMIT_WHOLE_SCENE", False)))
+    """A gt_sampling entry of AUG_CONFIG_LIST checked against :data:`GT_SAMPLING_KEYS` (its
+    PREPARE against :data:`PREPARE_KEYS`); ``where`` is the entry's dotted key."""
+    keys = resolve_entry(cfg, GT_SAMPLING_KEYS, where)
+    prepare = resolve_keys(keys.PREPARE, PREPARE_KEYS, f"{where}.PREPARE")
+    return GtSamplingConfig(tuple(keys.DB_INFO_PATH), _class_counts(prepare.filter_by_min_points),
+                            tuple(int(d) for d in prepare.filter_by_difficulty),
+                            _class_counts(keys.SAMPLE_GROUPS), int(keys.NUM_POINT_FEATURES),
+                            tuple(float(v) for v in keys.REMOVE_EXTRA_WIDTH),
+                            keys.LIMIT_WHOLE_SCENE)
 
 
 # ---- the database as per-class arrays -------------------------------------------------------
@@ -162,17 +138,14 @@ def _concat_pools(pools: Sequence[ClassPool]) -> ClassPool:
                      [f for p in pools for f in p.frame_ids], [g for p in pools for g in p.gt_idx])
 
 
-def _prepare(pools: Dict[str, ClassPool], filters: Sequence[Tuple[str, Tuple[Any, ...]]]
-             ) -> Dict[str, ClassPool]:
-    """OpenPCDet's PREPARE: min points per class (N <= 0: no filter), difficulties to drop."""
-    for name, values in filters:
-        if name == "filter_by_min_points":
-            for class_name, minimum in values:
-                if minimum > 0 and class_name in pools:
-                    pools[class_name] = pools[class_name].take(
-                        pools[class_name].counts >= minimum)
-        else:
-            pools = {k: p.take(~np.isin(p.difficulty, list(values))) for k, p in pools.items()}
+def _prepare(pools: Dict[str, ClassPool], config: GtSamplingConfig) -> Dict[str, ClassPool]:
+    """OpenPCDet's PREPARE: min points per class (N = 0: no filter), difficulties to drop."""
+    for class_name, minimum in config.min_points:
+        if minimum > 0 and class_name in pools:
+            pools[class_name] = pools[class_name].take(pools[class_name].counts >= minimum)
+    if config.drop_difficulties:
+        pools = {k: p.take(~np.isin(p.difficulty, config.drop_difficulties))
+                 for k, p in pools.items()}
     return pools
 
 
@@ -229,7 +202,7 @@ class GtSampler:
                 raise InputError(f"{where}: SAMPLE_GROUPS samples {name!r}, but the database "
                                  f"was built for classes {built_for}; rebuild with st3d-ld "
                                  f"database {root} --classes ... {name}")
-        self.pools = _prepare(merged, config.prepare)
+        self.pools = _prepare(merged, config)
         # classes not trained on are skipped, as OpenPCDet does
         self.groups = [(self.class_names.index(name) + 1, name, count)
                        for name, count in config.sample_groups if name in self.class_names]

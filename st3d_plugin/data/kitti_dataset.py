@@ -30,10 +30,13 @@ from typing import (TYPE_CHECKING, Any, Callable, Dict, List, Mapping, Optional,
 import numpy as np
 
 from st3d_plugin.beams.pointio import read_points
-from st3d_plugin.data.augmentation import AugmentationRecord, DataAugmentor
+from st3d_plugin.config import REQUIRED, KeyTable, resolve_keys
+from st3d_plugin.data.augmentation import AUGMENTOR_KEYS, AugmentationRecord, DataAugmentor
+from st3d_plugin.data.config_checks import flag, is_list, is_number, numbers_list, text
 from st3d_plugin.data.gt_sampling import GtSampler, parse_config
 from st3d_plugin.data.kitti_files import frame_file, label_objects, read_ring, read_split
-from st3d_plugin.data.processor import DataProcessor, PointFeatureEncoder, take_points
+from st3d_plugin.data.processor import (ENCODING_KEYS, PROCESSOR_STEPS, DataProcessor,
+                                        PointFeatureEncoder, take_points)
 from st3d_plugin.errors import InputError
 from st3d_plugin.formats.kitti import (Annotations, Calibration, boxes_lidar_to_camera,
                                        boxes_to_image, empty_annotations, fov_mask,
@@ -48,9 +51,28 @@ PathLike = Union[str, os.PathLike]
 LabelSource = Callable[[str], Tuple[np.ndarray, np.ndarray]]
 LOG = logging.getLogger(__name__)
 
-KNOWN_KEYS = ("DATASET", "DATA_PATH", "POINT_CLOUD_RANGE", "DATA_SPLIT", "FOV_POINTS_ONLY",
-              "IMAGE_SHAPE", "DATA_AUGMENTOR", "POINT_FEATURE_ENCODING", "DATA_PROCESSOR")
-DEFAULT_IMAGE_SHAPE = (375, 1242)  # (height, width), KITTI's
+
+def _is_point_cloud_range(value: Any) -> bool:
+    return is_list(value) and len(value) == 6 and all(map(is_number, value)) \
+        and all(value[axis] < value[axis + 3] for axis in range(3))
+
+
+# the dataset config's keys, types and ranges; the augmentor's, the encoder's and the processor's
+# blocks are their modules' tables (each step's keys are checked when the step is built)
+DATASET_KEYS: KeyTable = {
+    "DATASET": text("KittiDataset", choices=("KittiDataset",)),
+    "DATA_PATH": (None, lambda v: v is None or (isinstance(v, (str, os.PathLike))
+                                                 and bool(str(v))), "a folder path"),
+    "POINT_CLOUD_RANGE": (REQUIRED, _is_point_cloud_range,
+                          "[xmin, ymin, zmin, xmax, ymax, zmax]: six numbers, each max > its min"),
+    "DATA_SPLIT": {"train": text("train"), "test": text("val")},
+    "FOV_POINTS_ONLY": flag(True),
+    "IMAGE_SHAPE": numbers_list(2, (375, 1242), low=1, integral=True,  # KITTI's
+                                note="(height, width) in pixels"),
+    "DATA_AUGMENTOR": AUGMENTOR_KEYS,
+    "POINT_FEATURE_ENCODING": ENCODING_KEYS,
+    "DATA_PROCESSOR": PROCESSOR_STEPS,
+}
 
 
 @dataclass
@@ -74,46 +96,39 @@ class KittiDataset:
 
     def __init__(self, dataset_cfg: Mapping[str, Any], class_names: Sequence[str], training: bool,
                  root_path: Optional[PathLike] = None, split: Optional[str] = None,
-                 seed: int = 0):
-        for key in dataset_cfg:
-            if key not in KNOWN_KEYS:
-                raise InputError(f"dataset config: unknown key {key!r}; known: {list(KNOWN_KEYS)}")
+                 seed: int = 0, where: str = "DATA_CONFIG"):
+        """Every config value is checked here, before any file is read or loader worker starts;
+        ``where`` is the config's dotted key in InputErrors, with its file when the caller knows
+        it (``configs/st3d/base.yaml: DATA_CONFIG_TAR``)."""
+        cfg = resolve_keys(dataset_cfg, DATASET_KEYS, where)
         self.cfg = dataset_cfg
         self.class_names = list(class_names)
         self.training = training
         self.seed = int(seed)
-        if root_path is None and "DATA_PATH" not in dataset_cfg:
-            raise InputError("dataset config: DATA_PATH is missing and no root_path was given")
-        self.root = Path(root_path if root_path is not None else dataset_cfg["DATA_PATH"])
-        splits = dataset_cfg.get("DATA_SPLIT", {"train": "train", "test": "val"})
-        mode = "train" if training else "test"
-        if split is None and mode not in splits:
-            raise InputError(f"DATA_SPLIT={dict(splits)} lacks the {mode!r} split")
-        self.split = split or splits[mode]
-        self.frame_ids = read_split(self.root, self.split)
-        if "POINT_CLOUD_RANGE" not in dataset_cfg:
-            raise InputError("dataset config: POINT_CLOUD_RANGE is missing")
-        self.point_cloud_range = np.asarray(dataset_cfg["POINT_CLOUD_RANGE"], dtype=np.float64)
-        if self.point_cloud_range.shape != (6,) or \
-                (self.point_cloud_range[3:] <= self.point_cloud_range[:3]).any():
-            raise InputError(f"POINT_CLOUD_RANGE={list(dataset_cfg['POINT_CLOUD_RANGE'])} should "
-                             f"be [xmin, ymin, zmin, xmax, ymax, zmax] with max > min")
-        self.image_shape = tuple(int(v) for v in dataset_cfg.get("IMAGE_SHAPE",
-                                                                 DEFAULT_IMAGE_SHAPE))
-        self.fov_points_only = bool(dataset_cfg.get("FOV_POINTS_ONLY", True))
-        self.encoder = PointFeatureEncoder(dataset_cfg.get("POINT_FEATURE_ENCODING"))
-        self.augmentor = DataAugmentor(dataset_cfg.get("DATA_AUGMENTOR"))  # applied in training
-        # gt_sampling: its keys checked always, its database loaded for training only (OpenPCDet)
-        self.gt_sampler: Optional[GtSampler] = None
-        for where, op_cfg in self.augmentor.scene_ops:
-            sampling = parse_config(op_cfg, where)
-            if training:
-                self.gt_sampler = GtSampler(sampling, self.root, self.class_names, where)
-        self.processor = DataProcessor(dataset_cfg.get("DATA_PROCESSOR"), self.point_cloud_range,
-                                       training)
+        self.point_cloud_range = np.asarray(cfg.POINT_CLOUD_RANGE, dtype=np.float64)
+        self.image_shape = tuple(int(v) for v in cfg.IMAGE_SHAPE)
+        self.fov_points_only = cfg.FOV_POINTS_ONLY
+        self.encoder = PointFeatureEncoder(cfg.POINT_FEATURE_ENCODING,
+                                           f"{where}.POINT_FEATURE_ENCODING")
+        # applied in training, but checked in both modes
+        self.augmentor = DataAugmentor(cfg.DATA_AUGMENTOR, f"{where}.DATA_AUGMENTOR")
+        sampling = [(op_where, parse_config(op_cfg, op_where))
+                    for op_where, op_cfg in self.augmentor.scene_ops]
+        self.processor = DataProcessor(cfg.DATA_PROCESSOR, self.point_cloud_range, training,
+                                       f"{where}.DATA_PROCESSOR")
         self.voxel_size = self.processor.voxel_size
         self.grid_size = self.processor.grid_size
         self.num_point_features = self.encoder.num_point_features
+        if root_path is None and cfg.DATA_PATH is None:
+            raise InputError(f"{where}.DATA_PATH is missing and no root_path was given")
+        self.root = Path(root_path if root_path is not None else cfg.DATA_PATH)
+        self.split = split or cfg.DATA_SPLIT["train" if training else "test"]
+        self.frame_ids = read_split(self.root, self.split)
+        # gt_sampling's database is loaded for training only (OpenPCDet)
+        self.gt_sampler: Optional[GtSampler] = None
+        if training:
+            for op_where, op_sampling in sampling:
+                self.gt_sampler = GtSampler(op_sampling, self.root, self.class_names, op_where)
         # epoch, augmentation intensity; shared so that persistent workers see updates
         self._state = multiprocessing.RawArray("d", [0.0, 1.0])
         self._label_source: Optional[LabelSource] = None

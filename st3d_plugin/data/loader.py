@@ -33,13 +33,14 @@ def init_worker(worker_id: int, seed: int) -> None:
 def build_dataloader(dataset_cfg: Mapping[str, Any], class_names: Sequence[str], batch_size: int,
                      training: bool, workers: int, dist: bool = False, seed: int = 0,
                      root_path: Optional[PathLike] = None, split: Optional[str] = None,
-                     persistent_workers: bool = True
+                     persistent_workers: bool = True, where: str = "DATA_CONFIG"
                      ) -> Tuple[KittiDataset, DataLoader, Sampler]:
     """Returns (dataset, loader, sampler). Training shuffles with a generator seeded by ``seed``;
     under ``dist`` a DistributedSampler splits the frames (call its ``set_epoch`` and the
-    dataset's ``set_epoch`` every epoch, before iterating)."""
+    dataset's ``set_epoch`` every epoch, before iterating). The dataset checks every config
+    value before a worker starts; ``where`` names the config in its InputErrors."""
     dataset = KittiDataset(dataset_cfg, class_names, training, root_path=root_path, split=split,
-                           seed=seed)
+                           seed=seed, where=where)
     if dist:
         sampler: Sampler = DistributedSampler(dataset, shuffle=training, seed=seed)
         rank = torch.distributed.get_rank()

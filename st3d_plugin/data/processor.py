@@ -10,6 +10,9 @@ from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
+from st3d_plugin.config import KeyTable, resolve_keys
+from st3d_plugin.data.config_checks import (check_value, flag, integer, named_entries, names,
+                                            numbers_list, resolve_entry, text)
 from st3d_plugin.errors import InputError
 from st3d_plugin.ops.box_np import boxes_to_corners_np
 
@@ -24,29 +27,28 @@ def take_points(sample: Dict[str, Any], index: np.ndarray) -> None:
             sample[key] = sample[key][index]
 
 
+ENCODING_KEYS: KeyTable = {
+    "encoding_type": text("absolute_coordinates_encoding",
+                          choices=("absolute_coordinates_encoding",)),
+    "src_feature_list": names(SRC_FEATURES, distinct=True, what="the scan's column names"),
+    "used_feature_list": names(("x", "y", "z"), distinct=True, what="column names"),
+}
+
+
 class PointFeatureEncoder:
     """absolute_coordinates_encoding: choose columns of the source features by name; x, y, z must
     lead (``use_lead_xyz``). The paper uses x, y, z only across domains (intensity differs)."""
 
-    def __init__(self, encoding_cfg: Optional[Mapping[str, Any]]):
-        encoding_cfg = dict(encoding_cfg or {})
-        known = ("encoding_type", "used_feature_list", "src_feature_list")
-        for key in encoding_cfg:
-            if key not in known:
-                raise InputError(f"POINT_FEATURE_ENCODING: unknown key {key!r}; known: "
-                                 f"{list(known)}")
-        kind = encoding_cfg.get("encoding_type", "absolute_coordinates_encoding")
-        if kind != "absolute_coordinates_encoding":
-            raise InputError(f"POINT_FEATURE_ENCODING.encoding_type={kind!r}; known: "
-                             f"['absolute_coordinates_encoding']")
-        self.src = list(encoding_cfg.get("src_feature_list", SRC_FEATURES))
-        self.used = list(encoding_cfg.get("used_feature_list", ("x", "y", "z")))
+    def __init__(self, encoding_cfg: Optional[Mapping[str, Any]],
+                 where: str = "POINT_FEATURE_ENCODING"):
+        cfg = resolve_keys(encoding_cfg, ENCODING_KEYS, where)
+        self.src = list(cfg.src_feature_list)
+        self.used = list(cfg.used_feature_list)
         if self.used[:3] != ["x", "y", "z"]:
-            raise InputError(f"POINT_FEATURE_ENCODING.used_feature_list={self.used} should start "
-                             f"with x, y, z")
+            raise InputError(f"{where}.used_feature_list={self.used} should start with x, y, z")
         missing = [name for name in self.used if name not in self.src]
         if missing:
-            raise InputError(f"POINT_FEATURE_ENCODING.used_feature_list names {missing}, not in "
+            raise InputError(f"{where}.used_feature_list names {missing}, not in "
                              f"src_feature_list={self.src}")
         self.columns = [self.src.index(name) for name in self.used]
 
@@ -129,49 +131,53 @@ def points_to_voxels(points: np.ndarray, voxel_size: np.ndarray, point_cloud_ran
     return voxels, coords, num_points
 
 
-_PROCESSOR_KEYS = {
-    "mask_points_and_boxes_outside_range": ("REMOVE_OUTSIDE_BOXES",),
-    "shuffle_points": ("SHUFFLE_ENABLED",),
-    "transform_points_to_voxels": ("VOXEL_SIZE", "MAX_POINTS_PER_VOXEL", "MAX_NUMBER_OF_VOXELS"),
+# each step's keys, types and ranges; the step sees them with defaults filled in
+STEP_KEYS: Dict[str, KeyTable] = {
+    "mask_points_and_boxes_outside_range": {"REMOVE_OUTSIDE_BOXES": flag(True)},
+    "shuffle_points": {"SHUFFLE_ENABLED": {"train": flag(False), "test": flag(False)}},
+    "transform_points_to_voxels": {
+        "VOXEL_SIZE": numbers_list(3, low=0, low_open=True, note="[x, y, z] in metres"),
+        "MAX_POINTS_PER_VOXEL": integer(low=1),
+        "MAX_NUMBER_OF_VOXELS": {"train": integer(low=1), "test": integer(low=1)},
+    },
 }
+PROCESSOR_STEPS = named_entries("processor steps")
 
 
 class DataProcessor:
-    """``DATA_PROCESSOR``: the ordered list of mask / shuffle / voxelise steps."""
+    """``DATA_PROCESSOR``: the ordered list of mask / shuffle / voxelise steps, each checked
+    against its table in :data:`STEP_KEYS` here, in the main process; ``where`` is the list's
+    dotted key (with its file when the caller knows it) for the InputErrors."""
 
     def __init__(self, processor_cfg: Sequence[Mapping[str, Any]], point_cloud_range: np.ndarray,
-                 training: bool):
+                 training: bool, where: str = "DATA_PROCESSOR"):
+        check_value(processor_cfg, PROCESSOR_STEPS, where)
+        self.where = where
         self.steps: List[Mapping[str, Any]] = []
         self.point_cloud_range = np.asarray(point_cloud_range, dtype=np.float64)
         self.training = training
         self.voxel_size: Optional[np.ndarray] = None
         mode = "train" if training else "test"
-        for i, cfg in enumerate(processor_cfg or ()):
-            where = f"DATA_PROCESSOR[{i}]"
-            name = cfg.get("NAME")
-            if name not in _PROCESSOR_KEYS:
-                raise InputError(f"{where}: unknown NAME={name!r}; known: "
-                                 f"{sorted(_PROCESSOR_KEYS)}")
-            for key in cfg:
-                if key != "NAME" and key not in _PROCESSOR_KEYS[name]:
-                    raise InputError(f"{where} ({name}): unknown key {key!r}; known: "
-                                     f"{list(_PROCESSOR_KEYS[name])}")
-            if name == "transform_points_to_voxels":
-                for key in _PROCESSOR_KEYS[name]:
-                    if key not in cfg:
-                        raise InputError(f"{where} ({name}): missing key {key!r}")
-                self.voxel_size = np.asarray(cfg["VOXEL_SIZE"], dtype=np.float64)
-                if self.voxel_size.shape != (3,) or (self.voxel_size <= 0).any():
-                    raise InputError(f"{where}: VOXEL_SIZE={list(cfg['VOXEL_SIZE'])} should be "
-                                     f"three positive sizes")
-                self.max_points = int(cfg["MAX_POINTS_PER_VOXEL"])
-                self.max_voxels = int(cfg["MAX_NUMBER_OF_VOXELS"][mode])
+        for i, entry in enumerate(processor_cfg):
+            step_where = f"{where}[{i}]"
+            if entry["NAME"] not in STEP_KEYS:
+                raise InputError(f"{step_where}: unknown NAME={entry['NAME']!r}; known: "
+                                 f"{sorted(STEP_KEYS)}")
+            cfg = resolve_entry(entry, STEP_KEYS[entry["NAME"]], step_where)
+            if cfg.NAME == "transform_points_to_voxels":
+                self.voxel_size = np.asarray(cfg.VOXEL_SIZE, dtype=np.float64)
+                if (self.grid_size < 1).any():
+                    raise InputError(f"{step_where}.VOXEL_SIZE={list(cfg.VOXEL_SIZE)} leaves no "
+                                     f"cell along an axis of the range "
+                                     f"{self.point_cloud_range.tolist()}")
+                self.max_points = cfg.MAX_POINTS_PER_VOXEL
+                self.max_voxels = cfg.MAX_NUMBER_OF_VOXELS[mode]
             self.steps.append(cfg)
 
     @property
     def grid_size(self) -> np.ndarray:
         if self.voxel_size is None:
-            raise InputError("DATA_PROCESSOR has no transform_points_to_voxels step: no grid")
+            raise InputError(f"{self.where} has no transform_points_to_voxels step: no grid")
         extent = self.point_cloud_range[3:] - self.point_cloud_range[:3]
         return np.round(extent / self.voxel_size).astype(np.int64)
 
@@ -183,14 +189,13 @@ class DataProcessor:
             if name == "mask_points_and_boxes_outside_range":
                 take_points(sample, np.flatnonzero(points_in_range(sample["points"],
                                                                    self.point_cloud_range)))
-                if "gt_boxes" in sample and cfg.get("REMOVE_OUTSIDE_BOXES", True) \
-                        and self.training:
+                if "gt_boxes" in sample and cfg.REMOVE_OUTSIDE_BOXES and self.training:
                     keep = boxes_in_range(sample["gt_boxes"], self.point_cloud_range)
                     for key in ("gt_boxes", "gt_names"):
                         if key in sample:
                             sample[key] = sample[key][keep]
             elif name == "shuffle_points":
-                if cfg.get("SHUFFLE_ENABLED", {}).get(mode, False):
+                if cfg.SHUFFLE_ENABLED[mode]:
                     take_points(sample, rng.permutation(len(sample["points"])))
             else:
                 voxels, coords, num_points = points_to_voxels(

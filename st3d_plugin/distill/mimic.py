@@ -73,7 +73,6 @@ ROI_HEAD_KEYS: KeyTable = {
     "ENABLED": (False, lambda v: isinstance(v, bool), "a bool"),
     "LOSS_WEIGHT": (1.0, _non_negative, "a number >= 0"),
     "FC_CHANNELS": ([256, 256], _channels, "a list of ints >= 1"),
-    "LR": (0.001, lambda v: _non_negative(v) and v > 0, "a number > 0"),
 }
 
 
@@ -83,6 +82,10 @@ def resolve_distill_config(cfg: Optional[Mapping]) -> EasyDict:
     if out.CLS_BG_THRESH_LO > out.REG_FG_THRESH:
         raise InputError(f"DISTILL.CLS_BG_THRESH_LO={out.CLS_BG_THRESH_LO} should be <= "
                          f"DISTILL.REG_FG_THRESH={out.REG_FG_THRESH}")
+    if out.ROI_HEAD is not None and "LR" in out.ROI_HEAD:
+        raise InputError("DISTILL.ROI_HEAD: unknown key 'LR' (removed): the ROI head trains in "
+                         "the detector's optimiser, at OPTIMIZATION's lr and schedule, under its "
+                         "GRAD_NORM_CLIP; delete the key")
     out.ROI_HEAD = resolve_keys(out.ROI_HEAD or {}, ROI_HEAD_KEYS, "DISTILL.ROI_HEAD")
     return out
 
@@ -151,9 +154,12 @@ class MimicHook(HookBase):
     ``cfg`` is the DISTILL section (keys: :data:`DISTILL_KEYS`, :data:`ROI_HEAD_KEYS`).
     ``point_cloud_range`` and ``voxel_size`` (the dataset's) place LiDAR x, y on the BEV map;
     they are needed only for detectors that do not record them in the batch (see
-    :func:`bev_geometry`). Outside the engine's ``Trainer``, call ``prepare(device)`` once, add
-    ``losses(batch)`` after the student's forward pass, and call ``after_step()`` after the
-    optimiser step.
+    :func:`bev_geometry`). The ROI head is built on the first ``losses`` call (the map's
+    channel count sizes it) and handed to ``add_trainable``: the trainer puts it in its
+    optimiser, so it is clipped, scheduled and averaged over DDP ranks with the student. Outside
+    the engine's ``Trainer``, call ``prepare(device)`` once, add ``losses(batch)`` after the
+    student's forward pass and, with the ROI head, add ``roi_head_``'s parameters to your
+    optimiser after the first call.
     """
 
     def __init__(self, teacher: nn.Module, cfg: Optional[Mapping], *,
@@ -165,8 +171,7 @@ class MimicHook(HookBase):
         self.voxel_size = voxel_size
         self.cfg_: Optional[EasyDict] = None
         self.roi_head_: Optional[LightRoIHead] = None
-        self.roi_optimizer_: Optional[torch.optim.Optimizer] = None
-        self._pending_state: Dict[str, Any] = {}
+        self.roi_channels_: Optional[int] = None  # the map's channels the head was built for
 
     # -- set-up ------------------------------------------------------------------------------
     def before_train(self) -> None:
@@ -180,18 +185,18 @@ class MimicHook(HookBase):
         for param in self.teacher.parameters():
             param.requires_grad_(False)
 
-    def _roi_head(self, channels: int, device: torch.device) -> LightRoIHead:
-        """Built on first use, when the map's channel count is known; restores a resumed state."""
-        if self.roi_head_ is None:
-            head_cfg = self.cfg_.ROI_HEAD
-            self.roi_head_ = LightRoIHead(channels, self.cfg_.GRID_SIZE,
-                                          head_cfg.FC_CHANNELS).to(device)
-            self.roi_optimizer_ = torch.optim.Adam(self.roi_head_.parameters(), lr=head_cfg.LR)
-            if self._pending_state:
-                self.roi_head_.load_state_dict(self._pending_state["roi_head"])
-                self.roi_optimizer_.load_state_dict(self._pending_state["roi_optimizer"])
-                self._pending_state = {}
-        return self.roi_head_
+    def _build_roi_head(self, channels: int, device: torch.device,
+                        weights: Optional[Mapping[str, torch.Tensor]] = None) -> LightRoIHead:
+        """The head for a map of ``channels``, handed to the trainer: on first use, or with
+        ``weights`` when a resume restores it (before the trainer loads its optimiser state,
+        which holds the head's)."""
+        cfg = self.cfg_ if self.cfg_ is not None else resolve_distill_config(self.cfg)
+        head = LightRoIHead(channels, cfg.GRID_SIZE, cfg.ROI_HEAD.FC_CHANNELS).to(device)
+        if weights is not None:
+            head.load_state_dict(weights)
+        self.roi_head_, self.roi_channels_ = head, channels
+        self.add_trainable(head)
+        return head
 
     # -- per step ----------------------------------------------------------------------------
     def _teacher_forward(self, batch: Mapping[str, Any], device: torch.device) -> Dict[str, Any]:
@@ -248,32 +253,26 @@ class MimicHook(HookBase):
 
     def _roi_head_losses(self, pooled: torch.Tensor, samples: RoISamples
                          ) -> Dict[str, torch.Tensor]:
-        head = self._roi_head(pooled.shape[2], pooled.device)
+        head = self.roi_head_ if self.roi_head_ is not None else \
+            self._build_roi_head(pooled.shape[2], pooled.device)
         valid = samples.valid
         cls_logits, residuals = head(pooled[valid])
         terms = head.loss(cls_logits, residuals, samples.rois[valid], samples.gt_of_rois[valid],
                           samples.ious[valid], self.cfg_.REG_FG_THRESH)
         return {name: self.cfg_.ROI_HEAD.LOSS_WEIGHT * value for name, value in terms.items()}
 
-    def after_step(self) -> None:
-        """Step the ROI head's own optimiser: the head is not in the student, so the loop's
-        optimiser does not see it (and a saved student never contains it)."""
-        if self.roi_optimizer_ is not None:
-            self.roi_optimizer_.step()
-            self.roi_optimizer_.zero_grad(set_to_none=True)
-
     # -- checkpoint --------------------------------------------------------------------------
     def state_dict(self) -> Dict[str, Any]:
+        """The ROI head's weights (its optimiser state is in the trainer's optimiser's)."""
         if self.roi_head_ is None:
-            return dict(self._pending_state)
-        return {"roi_head": self.roi_head_.state_dict(),
-                "roi_optimizer": self.roi_optimizer_.state_dict()}
+            return {}
+        return {"roi_head": self.roi_head_.state_dict(), "channels": self.roi_channels_}
 
     def load_state_dict(self, state: Dict[str, Any]) -> None:
         if not state:
             return
-        if self.roi_head_ is None:
-            self._pending_state = dict(state)
-            return
-        self.roi_head_.load_state_dict(state["roi_head"])
-        self.roi_optimizer_.load_state_dict(state["roi_optimizer"])
+        if "channels" not in state:
+            raise InputError("the checkpoint's MimicHook state is from before the ROI head "
+                             "trained in the loop's optimiser (it has its own); start the stage "
+                             "afresh in a new output folder")
+        self._build_roi_head(int(state["channels"]), torch.device("cpu"), state["roi_head"])

@@ -3,7 +3,9 @@ one student per stage of the beam plan, each initialised from and distilled by t
 
 Layout under the run's output folder (``output/<config>/<tag>/``)::
 
-    plan.json                       the stages this run was started with (a rerun must match)
+    plan.json, config.yaml          the stages, options and resolved config this run was started
+                                    with (written once; a rerun with others is refused, the
+                                    differing keys named)
     stage_0_source/                 D0: trained here, or TEACHER_CKPT
     stage_<j>_<name>/ckpt/          checkpoint_epoch_N.pth of student D_j ('*' written as 's')
     stage_<j>_<name>/stage_eval.json  the picked checkpoint and its KITTI AP
@@ -39,13 +41,16 @@ from st3d_plugin.engine.checkpoint import checkpoint_name
 from st3d_plugin.engine.distributed import DistContext, seed_everything
 from st3d_plugin.engine.evaluation import evaluate
 from st3d_plugin.engine.optimization import build_optimizer, build_scheduler
-from st3d_plugin.engine.pipeline import load_weights, save_config, train_detector
-from st3d_plugin.engine.trainer import Trainer, loop_options
+from st3d_plugin.engine.pipeline import TRAINING_SECTIONS, load_weights, train_detector
+from st3d_plugin.engine.run_record import claim_run_dir
+from st3d_plugin.engine.trainer import DEFAULT_CKPT_SAVE_INTERVAL_MINUTES, Trainer, loop_options
 from st3d_plugin.errors import InputError
 from st3d_plugin.fileio import atomic_write_text
 from st3d_plugin.models.build import build_detector
 
 LOGGER = logging.getLogger(__name__)
+LD_SECTIONS = TRAINING_SECTIONS + ("LIDAR_DISTILL",)  # what the stages read
+PLAN_NAME = "plan.json"  # the stages, options and config digest this run was started with
 SUMMARY_METRICS = (("bev", "R40", "moderate"), ("3d", "R40", "moderate"))
 
 
@@ -159,6 +164,7 @@ class RunOptions:
     stage_ckpt: Optional[int] = None
     max_ckpt_save_num: int = 30
     progress: bool = True
+    ckpt_save_interval_minutes: float = DEFAULT_CKPT_SAVE_INTERVAL_MINUTES
 
 
 def _per_process_batch(cfg: Mapping, options: RunOptions) -> int:
@@ -186,7 +192,11 @@ def train_student(cfg: Mapping, ld: Mapping, stage_dir: Path, stage: Stage,
     MimicHook with the frozen teacher (USE_MIMIC); resumes from ``stage_dir/ckpt``."""
     context = options.context
     if context.is_main:
-        save_config(cfg, stage_dir / "config.yaml")
+        claim_run_dir(stage_dir, cfg, {
+            "batch_size": options.batch_size, "epochs": epochs, "seed": options.seed,
+            "stage": stage.name, "teacher_stage": None if teacher_stage is None else
+            teacher_stage.name, "teacher_ckpt": None if teacher_ckpt is None else str(teacher_ckpt),
+            "init_ckpt": None if init_ckpt is None else str(init_ckpt)}, LD_SECTIONS)
     seed_everything(options.seed + context.rank)
     base, loader, _ = build_dataloader(cfg["DATA_CONFIG"], cfg["CLASS_NAMES"],
                                        _per_process_batch(cfg, options), training=True,
@@ -211,7 +221,8 @@ def train_student(cfg: Mapping, ld: Mapping, stage_dir: Path, stage: Stage,
                       tensorboard_dir=stage_dir / "tensorboard", hooks=hooks,
                       **loop_options(optim_cfg),
                       max_ckpt_save_num=options.max_ckpt_save_num, context=context,
-                      progress=options.progress)
+                      progress=options.progress,
+                      ckpt_save_interval_minutes=options.ckpt_save_interval_minutes)
     trainer.train()
     return trainer
 
@@ -269,18 +280,6 @@ def summary_table(records: Sequence[Mapping[str, Any]], class_names: Sequence[st
     return "\n".join(lines) + "\n"
 
 
-def _check_plan(run_dir: Path, plan: Mapping[str, Any]) -> None:
-    """A rerun must continue the same plan; the first run writes it."""
-    path = run_dir / "plan.json"
-    if path.is_file():
-        previous = json.loads(path.read_text())
-        if previous != plan:
-            raise InputError(f"{path}: this run was started with another stage plan "
-                             f"{previous}; now {plan}. Use another --extra_tag")
-        return
-    atomic_write_text(path, json.dumps(plan, indent=2) + "\n")
-
-
 @dataclass(frozen=True)
 class ProgressiveResult:
     final_checkpoint: Path  # the last student's picked checkpoint
@@ -303,9 +302,10 @@ def run_progressive(cfg: Mapping, run_dir: Path, options: RunOptions) -> Progres
     plan = {"source_profile": ld["SOURCE_PROFILE"], "source_beams": source_beams,
             "stages": [st.name for st in stages], "epochs": epochs,
             "teacher_ckpt": ld["TEACHER_CKPT"], "teacher_mode": ld["TEACHER_MODE"],
-            "stage_ckpt": options.stage_ckpt}
-    if options.context.is_main:
-        _check_plan(run_dir, plan)
+            "stage_ckpt": options.stage_ckpt, "batch_size": options.batch_size,
+            "seed": options.seed}
+    if options.context.is_main:  # a rerun must continue the same plan and config
+        claim_run_dir(run_dir, cfg, plan, LD_SECTIONS, record_name=PLAN_NAME)
     LOGGER.info("LiDAR Distillation: %d-beam source -> %s", source_beams,
                 " -> ".join(st.name for st in stages))
     final = stages[-1]
@@ -320,7 +320,8 @@ def run_progressive(cfg: Mapping, run_dir: Path, options: RunOptions) -> Progres
             train_detector(cfg, teacher_dir, options.context, batch_size=options.batch_size,
                            epochs=epochs[0], workers=options.workers, seed=options.seed,
                            max_ckpt_save_num=options.max_ckpt_save_num,
-                           progress=options.progress)
+                           progress=options.progress,
+                           ckpt_save_interval_minutes=options.ckpt_save_interval_minutes)
             _require(ckpt)
     records = []
     if options.context.is_main:

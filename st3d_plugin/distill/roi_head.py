@@ -15,7 +15,8 @@ student's pooled ROI features: an IoU-confidence logit (target: the raw ROI-gt I
 Its losses (``loss_roi_cls``, ``loss_roi_reg``) give the student's BEV features a second-stage
 signal inside the same ROIs it mimics. It is off by default (``DISTILL.ROI_HEAD.ENABLED:
 False``), because the official runs, and the paper's numbers, train with no ROI-head loss. The
-hook owns the head and its optimiser. The head is never registered in the student, so a saved
+hook owns the head and hands it to the training loop's one optimiser (same lr schedule, gradient
+clip and DDP averaging as the student). The head is never registered in the student, so a saved
 student is parameter for parameter a plain detector and costs the same at inference.
 """
 from __future__ import annotations

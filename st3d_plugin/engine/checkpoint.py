@@ -7,7 +7,8 @@ and momenta are numpy float64), and nothing else numpy can build is allowed.
 A training checkpoint holds what an exact resume needs: model, optimiser, schedule, epoch and
 iteration, every hook's state and the random-number states (as tensors, so nothing is pickled).
 Keys follow OpenPCDet (``model_state``, ``optimizer_state``, ``epoch``, ``it``) so a model saved
-here loads there and back.
+here loads there and back. Besides ``checkpoint_epoch_N.pth`` a run may hold OpenPCDet's
+``latest_model.pth``, written by time inside an epoch; resume takes whichever is further on.
 """
 from __future__ import annotations
 
@@ -17,7 +18,7 @@ import random
 import re
 import zipfile
 from pathlib import Path
-from typing import Any, Dict, List, Optional
+from typing import Any, Dict, List, Optional, Tuple
 
 import numpy as np
 import torch
@@ -27,6 +28,7 @@ from st3d_plugin.fileio import PathLike, atomic_write
 
 LOGGER = logging.getLogger(__name__)
 CKPT_PATTERN = re.compile(r"^checkpoint_epoch_(\d+)\.pth$")
+LATEST_NAME = "latest_model.pth"  # OpenPCDet's mid-epoch checkpoint
 NUMPY_SCALAR_KINDS = (np.float64, np.float32, np.float16, np.int64, np.int32, np.int16, np.int8,
                       np.uint64, np.uint32, np.uint16, np.uint8, np.bool_)
 
@@ -107,14 +109,25 @@ def prune_checkpoints(folder: PathLike, keep: int) -> None:
         path.unlink(missing_ok=True)
 
 
-def newest_checkpoint(folder: PathLike) -> Optional[Dict[str, Any]]:
-    """The newest checkpoint in ``folder`` that loads, skipping unreadable ones (with a warning)."""
-    for path in reversed(list_checkpoints(folder)):
+def _readable(paths: List[Path]) -> Optional[Tuple[Path, Dict[str, Any]]]:
+    """The first of ``paths`` that loads, skipping unreadable ones (with a warning)."""
+    for path in paths:
         try:
-            return load_checkpoint(path)
+            return path, load_checkpoint(path)
         except InputError as exc:
             LOGGER.warning("skipping %s", exc)
     return None
+
+
+def resume_checkpoint(folder: PathLike) -> Optional[Tuple[Path, Dict[str, Any]]]:
+    """(path, state) a run in ``folder`` continues from: the newest readable epoch checkpoint,
+    or a readable ``latest_model.pth`` when it holds more iterations (on a tie the epoch
+    checkpoint, which also holds the epoch's end-of-epoch work)."""
+    latest = Path(folder) / LATEST_NAME
+    found = [_readable(list(reversed(list_checkpoints(folder)))),
+             _readable([latest] if latest.is_file() else [])]
+    return max((f for f in found if f is not None), key=lambda f: int(f[1].get("it", -1)),
+               default=None)
 
 
 def rng_state() -> Dict[str, Any]:

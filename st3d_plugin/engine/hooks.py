@@ -1,8 +1,11 @@
 """Extension points of the training loop, after detectron2's hooks plus a loss term.
 
 A hook may add named loss terms (``losses``), which the loop sums with the model's and logs by
-name; it never calls backward itself. Heavy work (pseudo labelling, teacher updates) belongs in
-``after_step`` so it does not sit between the data and the forward pass.
+name; it never calls backward itself. A hook that trains parameters of its own (a distillation
+ROI head) hands their module to ``add_trainable``; the trainer puts it in its one optimiser, so
+it is clipped, scheduled, averaged over DDP ranks and checkpointed with the rest.
+Heavy work (pseudo labelling, teacher updates) belongs in ``after_step`` so it does not sit
+between the data and the forward pass.
 """
 from __future__ import annotations
 
@@ -10,6 +13,7 @@ import weakref
 from typing import TYPE_CHECKING, Any, Dict, Optional
 
 import torch
+from torch import nn
 
 if TYPE_CHECKING:
     from st3d_plugin.engine.trainer import Trainer
@@ -40,6 +44,17 @@ class HookBase:
     def losses(self, batch: Dict[str, Any]) -> Dict[str, torch.Tensor]:
         """Extra named loss terms from the batch after the forward pass (e.g. ``loss_mimic``)."""
         return {}
+
+    def add_trainable(self, module: nn.Module) -> None:
+        """Train ``module``, which this hook built (on first use, once the batch tells its size,
+        or in ``load_state_dict``), with the model; call it before the module's first use. The
+        bound trainer moves it to the device, gives its parameters a param group of its
+        optimiser (with the schedule's lr) and, under DDP, sets rank 0's weights and averages
+        their gradients. The weights belong in the hook's ``state_dict``; their optimiser state
+        is in the trainer's. Unbound (outside a trainer) it does nothing: put the parameters in
+        your own optimiser."""
+        if self._trainer_ref is not None:
+            self.trainer.add_trainable(module)
 
     def after_step(self) -> None:
         """Called after the optimiser step; ``trainer.iteration`` already counts this step."""

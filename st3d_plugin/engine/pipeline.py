@@ -20,7 +20,8 @@ from st3d_plugin.engine.distributed import DistContext, seed_everything
 from st3d_plugin.engine.evaluation import evaluate
 from st3d_plugin.engine.hooks import HookBase
 from st3d_plugin.engine.optimization import build_optimizer, build_scheduler
-from st3d_plugin.engine.trainer import Trainer, loop_options
+from st3d_plugin.engine.run_record import claim_run_dir
+from st3d_plugin.engine.trainer import DEFAULT_CKPT_SAVE_INTERVAL_MINUTES, Trainer, loop_options
 from st3d_plugin.errors import InputError
 from st3d_plugin.fileio import PathLike, atomic_write_text
 from st3d_plugin.models.build import build_detector
@@ -28,6 +29,7 @@ from st3d_plugin.models.build import build_detector
 LOGGER = logging.getLogger(__name__)
 OUTPUT_ROOT = Path("output")
 REQUIRED_KEYS = ("CLASS_NAMES", "DATA_CONFIG", "MODEL")
+TRAINING_SECTIONS = REQUIRED_KEYS + ("OPTIMIZATION",)  # what training a detector reads
 
 
 def output_dir_for(cfg_file: PathLike, extra_tag: str, root: Path = OUTPUT_ROOT) -> Path:
@@ -75,14 +77,20 @@ def train_detector(cfg: Mapping[str, Any], output_dir: Path, context: DistContex
                    batch_size: Optional[int] = None, epochs: Optional[int] = None,
                    workers: int = 2, seed: int = 666, init_ckpt: Optional[PathLike] = None,
                    max_ckpt_save_num: int = 30, hooks: Sequence[HookBase] = (),
-                   progress: bool = True) -> Trainer:
+                   progress: bool = True,
+                   ckpt_save_interval_minutes: float = DEFAULT_CKPT_SAVE_INTERVAL_MINUTES
+                   ) -> Trainer:
     """Train, resuming from ``output_dir/ckpt`` when it holds checkpoints. ``batch_size`` is the
-    total over all processes (OpenPCDet's --batch_size); ``init_ckpt`` gives starting weights."""
+    total over all processes (OpenPCDet's --batch_size); ``init_ckpt`` gives starting weights;
+    ``ckpt_save_interval_minutes`` spaces the mid-epoch ``latest_model.pth`` (0: none)."""
     _check_config(cfg, training=True)
     optim_cfg = cfg["OPTIMIZATION"]
     per_process, epochs = resolve_batch_and_epochs(optim_cfg, context, batch_size, epochs)
     if context.is_main:
-        save_config(cfg, output_dir / "config.yaml")
+        claim_run_dir(output_dir, cfg, {"batch_size": per_process * context.world_size,
+                                        "epochs": epochs, "seed": seed,
+                                        "init_ckpt": None if init_ckpt is None else str(init_ckpt)},
+                      TRAINING_SECTIONS)
     seed_everything(seed + context.rank)
     dataset, loader, _ = build_dataloader(cfg["DATA_CONFIG"], cfg["CLASS_NAMES"],
                                           per_process, training=True,
@@ -97,7 +105,9 @@ def train_detector(cfg: Mapping[str, Any], output_dir: Path, context: DistContex
     trainer = Trainer(model, optimizer, scheduler, loader, epochs, ckpt_dir=output_dir / "ckpt",
                       tensorboard_dir=output_dir / "tensorboard", hooks=hooks,
                       **loop_options(optim_cfg),
-                      max_ckpt_save_num=max_ckpt_save_num, context=context, progress=progress)
+                      max_ckpt_save_num=max_ckpt_save_num,
+                      ckpt_save_interval_minutes=ckpt_save_interval_minutes, context=context,
+                      progress=progress)
     trainer.train()
     return trainer
 

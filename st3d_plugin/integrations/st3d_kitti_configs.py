@@ -29,12 +29,13 @@ from typing import Dict, List
 
 import yaml
 
-from st3d_plugin.config import CONFIG_ROOT, read_yaml_mapping
+from st3d_plugin.config import read_yaml_mapping
 from st3d_plugin.errors import InputError
 from st3d_plugin.fileio import atomic_write_text
 from st3d_plugin.integrations.st3d_patch import target_path
+from st3d_plugin.resources import patch_dir
 
-BLOCKS = CONFIG_ROOT.parent / "patches" / "kitti_st3d_self_train.yaml"
+BLOCKS = patch_dir("kitti_st3d_self_train.yaml")
 CONFIG_DIR = "cfgs/kitti-ld_models"  # under tools/, where ST3D keeps its cfgs
 # our detector names (configs/pcdet/kitti/<detector>_ld_*.yaml) -> ST3D's cfgs/kitti_models/ files
 KITTI_MODELS = {"pointpillar": "pointpillar", "secondiou": "second_iou", "pvrcnn": "pv_rcnn"}

@@ -23,7 +23,8 @@ def _train_source(job: PretrainJob, cfg: Mapping[str, Any]) -> PretrainResult:
     trainer = train_detector(cfg, job.output_dir, job.context, batch_size=job.batch_size,
                              epochs=job.epochs, workers=job.workers, seed=job.seed,
                              init_ckpt=job.init_ckpt, max_ckpt_save_num=job.max_ckpt_save_num,
-                             progress=job.progress)
+                             progress=job.progress,
+                             ckpt_save_interval_minutes=job.ckpt_save_interval_minutes)
     ckpt_dir = job.output_dir / "ckpt"
     return PretrainResult(ckpt_dir / checkpoint_name(trainer.epoch),
                           f"trained {trainer.epoch} epochs ({trainer.iteration} iterations); "
@@ -74,7 +75,7 @@ def lidar_distill(job: PretrainJob) -> PretrainResult:
     result = run_progressive(cfg, job.output_dir, RunOptions(
         job.context, batch_size=job.batch_size, workers=job.workers, seed=job.seed,
         stage_ckpt=job.stage_ckpt, max_ckpt_save_num=job.max_ckpt_save_num,
-        progress=job.progress))
+        progress=job.progress, ckpt_save_interval_minutes=job.ckpt_save_interval_minutes))
     return PretrainResult(result.final_checkpoint,
                           f"LiDAR Distillation done; final student {result.final_checkpoint}; "
                           f"summary in {job.output_dir / 'summary.txt'}")

@@ -42,6 +42,7 @@ class PretrainJob:
     init_ckpt: Optional[str] = None
     max_ckpt_save_num: int = 30
     stage_ckpt: Optional[int] = None  # multi-stage methods: the epoch each stage hands on
+    ckpt_save_interval_minutes: float = 5.0  # mid-epoch latest_model.pth (0: none)
     progress: bool = True
 
 

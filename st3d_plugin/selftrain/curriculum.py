@@ -31,7 +31,8 @@ def scale_augmentations(aug_list: Sequence[Mapping], intensity: float) -> list[d
         entry = copy.deepcopy(dict(entry))
         if entry.get("NAME") in SCALED_RANGES:
             key, neutral = SCALED_RANGES[entry["NAME"]]
-            low, high = entry[key]
+            value = entry[key]  # a single v >= 0 means [-v, v], as the augmentor reads it
+            low, high = (-value, value) if isinstance(value, (int, float)) else value
             half = max(high - neutral, neutral - low)
             if abs((high - neutral) - (neutral - low)) > 1e-6 * max(1.0, half):
                 raise InputError(f"{entry['NAME']}.{key}={[low, high]} should be symmetric "

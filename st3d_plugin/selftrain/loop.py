@@ -26,8 +26,9 @@ from st3d_plugin.engine.checkpoint import checkpoint_name
 from st3d_plugin.engine.distributed import DistContext, barrier, seed_everything
 from st3d_plugin.engine.evaluation import evaluate
 from st3d_plugin.engine.optimization import build_optimizer, build_scheduler
-from st3d_plugin.engine.pipeline import load_weights, resolve_batch_and_epochs, save_config
-from st3d_plugin.engine.trainer import Trainer, loop_options
+from st3d_plugin.engine.pipeline import TRAINING_SECTIONS, load_weights, resolve_batch_and_epochs
+from st3d_plugin.engine.run_record import claim_run_dir
+from st3d_plugin.engine.trainer import DEFAULT_CKPT_SAVE_INTERVAL_MINUTES, Trainer, loop_options
 from st3d_plugin.errors import InputError
 from st3d_plugin.fileio import PathLike, atomic_write_text
 from st3d_plugin.models.build import build_detector
@@ -38,6 +39,8 @@ from st3d_plugin.selftrain.pseudo_labels import update_epochs
 from st3d_plugin.selftrain.target_dataset import build_target
 
 LOGGER = logging.getLogger(__name__)
+# what self-training reads (the source split for calibration and SRC mixing included)
+SELF_TRAIN_SECTIONS = TRAINING_SECTIONS + ("DATA_CONFIG_TAR", "SELF_TRAIN")
 
 
 def _number(v: Any, low: float = 0.0) -> bool:
@@ -184,7 +187,9 @@ def self_train(cfg: Mapping[str, Any], pretrained_ckpt: Optional[PathLike], outp
                context: DistContext, *, batch_size: Optional[int] = None,
                epochs: Optional[int] = None, workers: int = 2, seed: int = 666,
                max_ckpt_save_num: int = 30, evaluate_after: bool = True,
-               progress: bool = True) -> SelfTrainResult:
+               progress: bool = True,
+               ckpt_save_interval_minutes: float = DEFAULT_CKPT_SAVE_INTERVAL_MINUTES
+               ) -> SelfTrainResult:
     """Self-train ``cfg["MODEL"]`` from ``pretrained_ckpt`` on ``DATA_CONFIG_TAR``; resumes."""
     for key in ("CLASS_NAMES", "MODEL", "OPTIMIZATION", "DATA_CONFIG_TAR", "SELF_TRAIN"):
         if key not in cfg:
@@ -194,7 +199,10 @@ def self_train(cfg: Mapping[str, Any], pretrained_ckpt: Optional[PathLike], outp
     per_process, epochs = resolve_batch_and_epochs(optim_cfg, context, batch_size, epochs)
     output_dir = Path(output_dir)
     if context.is_main:
-        save_config(cfg, output_dir / "config.yaml")
+        claim_run_dir(output_dir, cfg, {
+            "batch_size": per_process * context.world_size, "epochs": epochs, "seed": seed,
+            "pretrained_ckpt": None if pretrained_ckpt is None else str(pretrained_ckpt)},
+            SELF_TRAIN_SECTIONS)
     seed_everything(seed + context.rank)
     class_names = list(cfg["CLASS_NAMES"])
     target = build_target(cfg["DATA_CONFIG_TAR"], class_names, per_process, workers, seed,
@@ -233,7 +241,8 @@ def self_train(cfg: Mapping[str, Any], pretrained_ckpt: Optional[PathLike], outp
                       ckpt_dir=output_dir / "ckpt", tensorboard_dir=output_dir / "tensorboard",
                       hooks=hooks, **loop_options(optim_cfg),
                       max_ckpt_save_num=max_ckpt_save_num, context=context, progress=progress,
-                      model_loss_weight=st.TAR.LOSS_WEIGHT)
+                      model_loss_weight=st.TAR.LOSS_WEIGHT,
+                      ckpt_save_interval_minutes=ckpt_save_interval_minutes)
     trainer.train()
     ckpt = output_dir / "ckpt" / checkpoint_name(epochs)
     results = None

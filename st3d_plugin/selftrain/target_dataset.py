@@ -85,11 +85,12 @@ def build_target(data_cfg_tar: Mapping[str, Any], class_names: Sequence[str], ba
     cfg, stage, beam_labels = split_target_config(data_cfg_tar)
     labelled, train, _ = build_dataloader(cfg, class_names, batch_size, training=True,
                                           workers=workers, dist=dist, seed=seed,
-                                          persistent_workers=False)
+                                          persistent_workers=False, where="DATA_CONFIG_TAR")
     unaugmented, label, _ = build_dataloader(cfg, class_names, batch_size, training=False,
-                                             workers=workers, split=labelled.split, seed=seed)
+                                             workers=workers, split=labelled.split, seed=seed,
+                                             where="DATA_CONFIG_TAR")
     evaluated, test, _ = build_dataloader(cfg, class_names, batch_size, training=False,
-                                          workers=workers, seed=seed)
+                                          workers=workers, seed=seed, where="DATA_CONFIG_TAR")
     return TargetData(labelled, _view(train, labelled, stage, beam_labels, seed),
                       _view(label, unaugmented, stage, beam_labels, seed),
                       _view(test, evaluated, stage, beam_labels, seed))

@@ -1,5 +1,7 @@
 """Render frames and generate whole KITTI-layout datasets: deterministic per (seed, frame),
-resumable, optionally in worker processes.
+resumable, optionally in worker processes. A frame whose generation raises does not stop the
+others: they are all written, then ``ItemsFailed`` lists the bad ones (``fail_fast`` for the first
+error at once), and the ImageSets, which mark the dataset complete, are not written.
 
 Frame ``i`` of seed ``s`` draws its scene from default_rng([s, i]) and each sensor's noise from
 default_rng([s, i, sensor stream]), so any frame can be remade alone (resume, workers) and one
@@ -7,19 +9,20 @@ scene can be rendered by several sensors.
 """
 from __future__ import annotations
 
-import multiprocessing
 import os
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Dict, List, Sequence, Union
 
 import numpy as np
 from tqdm import tqdm
 
+from st3d_plugin.batch import ItemsFailed, run_items
 from st3d_plugin.beams.profiles import SensorProfile
 from st3d_plugin.errors import InputError
 from st3d_plugin.formats.kitti import Annotations, Calibration, fov_mask
 from st3d_plugin.sim.camera import Camera, annotate
-from st3d_plugin.sim.kitti_writer import frame_complete, write_frame, write_image_sets
+from st3d_plugin.sim.kitti_writer import frame_complete, frame_id, write_frame, write_image_sets
 from st3d_plugin.sim.lidar import SensorModel, scan, sensor_from_profile, sensor_stream
 from st3d_plugin.sim.raycast import Scene
 from st3d_plugin.sim.scene import SceneConfig, generate_scene
@@ -91,9 +94,12 @@ def _make_star(args) -> int:
 
 def generate(root: PathLike, sensor: Union[str, SensorProfile], splits: Dict[str, Sequence[int]],
              seed: int, scene: SceneConfig = SceneConfig(), workers: int = 1,
-             crop: str = "camera", progress: bool = True, desc: str = "simulate") -> List[int]:
+             crop: str = "camera", progress: bool = True, desc: str = "simulate",
+             fail_fast: bool = False) -> List[int]:
     """Write every frame of ``splits`` under ``root`` that is not already complete, then the
-    ImageSets; returns the frame indices made this call."""
+    ImageSets; returns the frame indices made this call. Raises ``ItemsFailed`` after the good
+    frames when some frames failed (their split files are then removed: a rerun makes the
+    missing frames and writes them), or the first frame's error at once with ``fail_fast``."""
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise InputError(f"workers={workers!r} should be a positive integer")
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
@@ -106,16 +112,15 @@ def generate(root: PathLike, sensor: Union[str, SensorProfile], splits: Dict[str
     bar = tqdm(total=len(indices), initial=len(indices) - len(todo), desc=desc, unit="frame",
                disable=not progress)
     try:
-        if workers == 1 or len(todo) <= 1:
-            for index in todo:
-                _make(job, index)
-                bar.update()
-        else:
-            with multiprocessing.get_context("fork").Pool(workers) as pool:
-                for _ in pool.imap_unordered(_make_star, [(job, i) for i in todo]):
-                    bar.update()
+        batch = run_items(_make_star, [(job, i) for i in todo],
+                          [f"frame {frame_id(i)}" for i in todo], fail_fast=fail_fast,
+                          workers=workers, context="fork", on_done=bar.update)
     finally:
         bar.close()
+    if not batch.ok:
+        for name in splits:  # stale split files from an earlier run would say "complete"
+            (Path(root) / "ImageSets" / f"{name}.txt").unlink(missing_ok=True)
+        raise ItemsFailed(batch, "frames")
     write_image_sets(root, {name: list(split) for name, split in splits.items()})
     return todo
 

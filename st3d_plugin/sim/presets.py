@@ -16,12 +16,13 @@ from st3d_plugin.beams.profiles import load_profile
 from st3d_plugin.config import read_yaml_mapping
 from st3d_plugin.errors import InputError
 from st3d_plugin.fileio import atomic_write_text
+from st3d_plugin.resources import config_dir
 from st3d_plugin.sim.dataset import check_crop, generate
 from st3d_plugin.sim.lidar import sensor_from_profile
 from st3d_plugin.sim.scene import SceneConfig
 
 PathLike = Union[str, os.PathLike]
-PRESET_DIR = Path(__file__).resolve().parents[2] / "configs" / "sim"
+PRESET_DIR = config_dir("sim")
 SIZES = ("tiny", "small", "default", "benchmark")
 SPLITS = ("train", "val")
 MANIFEST = "manifest.json"
