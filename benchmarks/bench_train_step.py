@@ -107,7 +107,7 @@ def profile(args: argparse.Namespace) -> Dict[str, float]:
     import torch
 
     from st3d_plugin.data.collate import collate_batch
-    from st3d_plugin.engine.trainer import batch_to_device
+    from st3d_plugin.engine.device import batch_to_device
 
     _, dataset, _, model, trainer = _setup(args, 0)
     parts: Dict[str, float] = defaultdict(float)

@@ -135,7 +135,7 @@ def tiny_batches(setup: Dict[str, Any]) -> Tuple[Any, Any, Dict[str, Any], Dict[
 
 @check("PointPillars forward / backward on CUDA (and CUDA == CPU forward)")
 def check_pointpillars(device: torch.device, setup: Dict[str, Any]) -> str:
-    from st3d_plugin.engine.trainer import batch_to_device
+    from st3d_plugin.engine.device import batch_to_device
     from st3d_plugin.models.build import build_detector
 
     cfg, dataset, batch, _ = tiny_batches(setup)
@@ -163,7 +163,7 @@ def check_pointpillars(device: torch.device, setup: Dict[str, Any]) -> str:
 @check("MimicHook on CUDA (teacher frozen, student gets the gradient)")
 def check_mimic(device: torch.device, setup: Dict[str, Any]) -> str:
     from st3d_plugin.distill.mimic import MimicHook
-    from st3d_plugin.engine.trainer import batch_to_device
+    from st3d_plugin.engine.device import batch_to_device
     from st3d_plugin.models.build import build_detector
 
     cfg, dataset, _, batch = tiny_batches(setup)

@@ -26,6 +26,7 @@ from st3d_plugin.distill.mimic import MimicHook
 from st3d_plugin.engine.distributed import DistContext
 from st3d_plugin.engine.evaluation import evaluate, predict
 from st3d_plugin.engine.optimization import build_optimizer, build_scheduler
+from st3d_plugin.engine.options import TrainOptions
 from st3d_plugin.engine.pipeline import load_weights, train_detector
 from st3d_plugin.engine.trainer import Trainer
 from st3d_plugin.models.build import build_detector
@@ -85,8 +86,8 @@ def main(argv=None) -> dict:
     args = parser.parse_args(argv)
     cfg = apply_overrides(load_config(args.cfg_file), args.set_cfgs)
     stage = parse_mode(args.mode, load_profile(cfg.LIDAR_DISTILL.SOURCE_PROFILE).beams)
-    train_detector(cfg, args.output / "source", CPU, epochs=args.epochs, workers=0,
-                   progress=False)
+    train_detector(cfg, args.output / "source", TrainOptions(CPU, workers=0, progress=False),
+                   epochs=args.epochs)
     start = args.output / "source" / "ckpt" / f"checkpoint_epoch_{args.epochs}.pth"
     if args.ld:
         model = distill(cfg, start, stage, args.epochs, args.output / "student")

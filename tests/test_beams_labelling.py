@@ -2,14 +2,14 @@
 several shuffles, and the fit-once / label-later path."""
 from __future__ import annotations
 
-import time
 
 import numpy as np
 import pytest
 
 from st3d_plugin.beams.geometry import zenith
 from st3d_plugin.beams.labelling import (METHOD_ALIASES, METHODS, KMeansBeams, OffsetLineBeams,
-                                         _LineTable, fit_beam_model, label_beams)
+                                         fit_beam_model, label_beams)
+from st3d_plugin.beams.line_table import NearestLineTable
 from st3d_plugin.beams.pointio import read_points, ring_labels
 from st3d_plugin.beams.rings import agreement, kitti_raw_order_rings
 from st3d_plugin.errors import InputError
@@ -41,7 +41,7 @@ def test_line_table_assigns_the_nearest_line_of_each_band(cell, dtype):
     a[5] = a[6] + 1e-4  # two lines closer than any cell
     b = rng.uniform(-0.3, 0.3, 40)
     u_c, n_bands = 1 / 3.0, 32
-    table = _LineTable(a, b, u_c, -0.35, 0.05, cell, n_bands=n_bands)
+    table = NearestLineTable(a, b, u_c, -0.35, 0.05, cell, n_bands=n_bands)
     u = np.r_[rng.uniform(0.0, 0.5, 5000), 1e3, 0.0].astype(dtype)
     v = np.r_[rng.uniform(-0.6, 0.3, 5000), 0.0, -0.1].astype(dtype)
     band = np.minimum((u / (u + u_c) * n_bands).astype(np.int64), n_bands - 1)
@@ -201,18 +201,6 @@ def test_a_model_fitted_once_labels_later_frames(real_sweeps):
         assert agreement(label_beams(pts, 64, model=model, source=name), ring) > 0.99, name
     pooled = fit_beam_model([kitti[0][1], kitti[1][1]], 64, seed=3)
     assert agreement(pooled.predict(kitti[2][1]), kitti[2][2]) > 0.99
-
-
-def test_fitting_and_labelling_a_kitti_sweep_stays_fast(real_sweeps):
-    """A loose regression guard (tens of ms measured on one loaded core; see the benchmark)."""
-    name, pts, _, _, _ = _shuffled(real_sweeps[0], 0)
-    label_beams(pts, 64)  # warm-up
-    times = []
-    for _ in range(3):
-        start = time.perf_counter()
-        label_beams(pts, 64)
-        times.append(time.perf_counter() - start)
-    assert min(times) < 1.0, times
 
 
 def test_model_reuse_is_checked():

@@ -14,6 +14,7 @@ from st3d_plugin.beams.pointio import read_points, write_points
 from st3d_plugin.beams.rings import agreement, kitti_raw_order_rings
 from st3d_plugin.beams.sensor_labeller import SensorLabeller
 from st3d_plugin.cli.main import main
+from st3d_plugin.errors import InputError
 from test_beams_labelling import synthetic_scan
 
 OFFSETS = (0.2, -0.1)  # lasers' heights above the centre, lowest to highest beam (m)
@@ -80,9 +81,9 @@ def test_bad_frames_are_still_rejected_by_name():
     labeller = SensorLabeller(16, reference=lambda: scans[0][0]).fit()
     bad = scans[0][0].copy()
     bad[3, 1] = np.nan
-    with pytest.raises(Exception, match="scan.bin: 1 points have NaN"):
+    with pytest.raises(InputError, match="scan.bin: 1 points have NaN"):
         labeller.labels(bad, source="scan.bin")
-    with pytest.raises(Exception, match="tiny.bin: .*fewer than num_beams=16"):
+    with pytest.raises(InputError, match="tiny.bin: .*fewer than num_beams=16"):
         labeller.labels(scans[0][0][:5], source="tiny.bin")
 
 

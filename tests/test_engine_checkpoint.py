@@ -1,6 +1,7 @@
 """Checkpoints: round trip, plain model states, clear errors for foreign and truncated files."""
 from __future__ import annotations
 
+import pickle
 import random
 
 import numpy as np
@@ -94,7 +95,7 @@ def test_numpy_scalars_of_an_optimiser_state_are_read_and_nothing_else(tmp_path)
     torch.save({"model_state": ToyModel().state_dict(),
                 "optimizer_state": {"lr": np.float64(0.003), "moms": (np.float64(0.95), 0.85),
                                     "step": np.int64(4), "flag": np.bool_(True)}}, path)
-    with pytest.raises(Exception, match="numpy"):
+    with pytest.raises(pickle.UnpicklingError, match="numpy"):
         torch.load(path, weights_only=True)  # what the plain weights-only read says
     state = load_checkpoint(path)
     assert state["optimizer_state"]["lr"] == 0.003 and state["optimizer_state"]["step"] == 4

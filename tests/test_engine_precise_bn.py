@@ -10,9 +10,10 @@ import torch
 
 from engine_toys import CountingHook, ToyDataset, toy_loader
 from st3d_plugin.engine.checkpoint import load_checkpoint
+from st3d_plugin.engine.factory import loop_options
 from st3d_plugin.engine.optimization import build_optimizer, build_scheduler
 from st3d_plugin.engine.precise_bn import PreciseBNHook, batchnorm_layers, recompute_batchnorm
-from st3d_plugin.engine.trainer import Trainer, loop_options
+from st3d_plugin.engine.trainer import Trainer
 from st3d_plugin.errors import InputError
 
 CFG = {"OPTIMIZER": "sgd", "LR": 0.05, "MOMENTUM": 0.9, "WEIGHT_DECAY": 0.0,
@@ -111,7 +112,7 @@ def test_runs_with_and_without_the_hook_resume_each_others_checkpoints(tmp_path)
 
 def test_stateful_hooks_must_still_match(tmp_path):
     trainer(BNModel(), 1, tmp_path / "c", hooks=[CountingHook()]).train()
-    with pytest.raises(Exception, match="hooks .* differ"):
+    with pytest.raises(InputError, match="hooks .* differ"):
         trainer(BNModel(), 2, tmp_path / "c").train()
 
 

@@ -229,15 +229,16 @@ def test_collate_adds_the_collated_teacher():
 
 def test_beam_label_sources():
     points = np.array([[1, 0, 0, 0], [2, 0, 0, 63]], np.float32)
-    np.testing.assert_array_equal(BeamLabelSource.parse("ring:3").labels(points, 64, 0, "p"),
-                                  [0, 63])
-    np.testing.assert_array_equal(BeamLabelSource.parse("row:3").labels(points, 64, 0, "p"),
-                                  [63, 0])
+    np.testing.assert_array_equal(BeamLabelSource.parse("ring:3").labels(points, 64), [0, 63])
+    np.testing.assert_array_equal(BeamLabelSource.parse("row:3").labels(points, 64), [63, 0])
     with pytest.raises(InputError, match="points have 4 columns"):
-        BeamLabelSource.parse("ring:4").labels(points, 64, 0, "p")
-    for bad in ("ring", "column:3", "ring:x", "nope"):
+        BeamLabelSource.parse("ring:4").labels(points, 64, source="p")
+    for bad in ("column:3", "ring:x", "nope"):
         with pytest.raises(InputError, match="BEAM_LABELS"):
             BeamLabelSource.parse(bad)
+    # the data's ring channel: pcdet samples have none beside their columns (ring:K)
+    with pytest.raises(InputError, match="LIDAR_DISTILL.BEAM_LABELS='ring' .*'ring:K'"):
+        PairedPcdetDataset(FakePcdetDataset(1), parse_mode("32", BEAMS), "ring")
 
 
 def test_mimic_through_the_adapter_trains_the_student_only():

@@ -96,7 +96,8 @@ def test_collate_paired_gives_a_teacher_sub_batch(base):
     assert "teacher" not in alone and alone["batch_size"] == 1
 
 
-def test_ring_labels_fall_back_to_the_default_labeller(base, monkeypatch):
+def test_ring_or_default_falls_back_to_the_default_labeller_and_ring_is_strict(base,
+                                                                                 monkeypatch):
     methods = []
 
     def spy(self, points, ring=None, seed=0, source=""):
@@ -105,11 +106,17 @@ def test_ring_labels_fall_back_to_the_default_labeller(base, monkeypatch):
 
     monkeypatch.setattr(SensorLabeller, "labels", spy)
     monkeypatch.setattr(base, "get_ring", lambda frame_id, n: None)
-    sample = MiddleDomainDataset(base, parse_mode("16", 64), beam_labels="ring")[0]
+    sample = MiddleDomainDataset(base, parse_mode("16", 64), beam_labels="ring_or_default")[0]
     # the default labeller, fitted once on the split's first frame; kmeans fits every frame
     assert methods == [("default", True)] and "ring" not in sample
+    assert MiddleDomainDataset(base, parse_mode("16", 64)).beam_labels.text == "ring_or_default"
     MiddleDomainDataset(base, parse_mode("16", 64), beam_labels="kmeans")[0]
     assert methods == [("default", True), ("kmeans", False)]
+    with pytest.raises(InputError, match="frame 000000: BEAM_LABELS='ring' reads the data's ring "
+                                         "channel, which this frame has none of: "
+                                         "'ring_or_default' labels such frames"):
+        MiddleDomainDataset(base, parse_mode("16", 64), beam_labels="ring")[0]
+    assert len(methods) == 2  # strict: no labeller was asked
 
 
 def test_offline_folder_from_beams_downsample(base, layout, tmp_path, capsys):
@@ -137,5 +144,5 @@ def test_bad_pairings_are_input_errors(base):
         MiddleDomainDataset(base, parse_mode("32", 64), teacher_stage=parse_mode("16", 64))
     with pytest.raises(InputError, match="is for source_beams=32"):
         MiddleDomainDataset(base, parse_mode("16", 64), teacher_stage=parse_mode("32", 32))
-    with pytest.raises(InputError, match=r"BEAM_LABELS='rings' is unknown; known: \["):
+    with pytest.raises(InputError, match=r"^BEAM_LABELS='rings' should be 'ring' \(the data's "):
         MiddleDomainDataset(base, parse_mode("16", 64), beam_labels="rings")

@@ -18,8 +18,9 @@ from st3d_plugin.data.collate import collate_batch
 from st3d_plugin.data.kitti_dataset import KittiDataset
 from st3d_plugin.distill import progressive
 from st3d_plugin.distill.mimic import MimicHook
-from st3d_plugin.distill.progressive import (picked_checkpoint, plan_from_config,
-                                             resolve_ld_config, stage_epochs)
+from st3d_plugin.distill.progressive import plan_from_config, resolve_ld_config, stage_epochs
+from st3d_plugin.distill.stage_chain import picked_checkpoint
+from st3d_plugin.engine import factory
 from st3d_plugin.engine.checkpoint import list_checkpoints, load_model_state
 from st3d_plugin.errors import InputError
 from st3d_plugin.models.build import build_detector
@@ -96,7 +97,7 @@ def resumed_run(tmp_path_factory):
 
         students, resumed = [], []
 
-        class SpyTrainer(progressive.Trainer):
+        class SpyTrainer(factory.Trainer):
             def train(self):
                 super().train()
                 resumed.append(self.resumed_from_epoch)
@@ -110,7 +111,7 @@ def resumed_run(tmp_path_factory):
                                 init_ckpt, epochs, options)
 
         patch.setattr(progressive, "train_detector", no_teacher_training)
-        patch.setattr(progressive, "Trainer", SpyTrainer)
+        patch.setattr(factory, "Trainer", SpyTrainer)  # every loop is built there
         patch.setattr(progressive, "train_student", spy_student)
         out = io.StringIO()
         with contextlib.redirect_stdout(out):

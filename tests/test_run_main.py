@@ -13,11 +13,14 @@ import pytest
 from st3d_plugin import run as run_module
 from st3d_plugin.cli.main import main
 from st3d_plugin.errors import InputError
-from st3d_plugin.run import (SETTINGS, Data, _ld_config, check_claims, format_table,
+from st3d_plugin.run import steps as steps_module
+from st3d_plugin.run import (SETTINGS, Data, check_claims, format_table, ld_config,
                              load_run_preset, run_preset, step_config, subset_split,
                              with_options, write_report)
 
 FOUR = ["direct", "st3d", "ld", "ld_st3d"]
+# the steps a kitti_* setting can run (sn needs a <prefix>sn.yaml: the cross-sensor setting's)
+STEPS = ["source", "source_val", "direct", "st3d", "ld", "ld_st3d", "oracle"]
 ALL = ["source_val"] + FOUR + ["oracle"]
 
 
@@ -41,8 +44,9 @@ def test_seed_and_setting_options():
     assert with_options(tiny, seeds=1).seeds == (0,)
     assert with_options(tiny, settings=["cross"]).settings == ("cross",)
     assert with_options(tiny, methods=["oracle"]).methods == ("oracle",)
-    with pytest.raises(InputError, match=r"--methods \['sn'\]: unknown"):
-        with_options(tiny, methods=["sn"])
+    with pytest.raises(InputError, match=r"--methods \['ssn'\]: unknown"):
+        with_options(tiny, methods=["ssn"])
+    assert with_options(tiny, methods=["sn"]).methods == ("sn",)  # a pretraining method's row
     with pytest.raises(InputError, match=r"--setting \['kitti_8'\]: unknown"):
         with_options(tiny, settings=["kitti_8"])
     with pytest.raises(InputError, match="--seeds=0 should be >= 1"):
@@ -101,7 +105,7 @@ def test_step_configs_point_every_row_at_the_same_target(tmp_path):
 def test_ld_gets_the_shared_source_model_and_one_epoch_count_per_stage(tmp_path):
     preset = load_run_preset("tiny")
     for name, stages in (("kitti_16s", 2), ("kitti_32", 1), ("kitti_16", 2)):
-        cfg = _ld_config(step_config(SETTINGS[name], "ld", _data(tmp_path), preset), "d0.pth",
+        cfg = ld_config(step_config(SETTINGS[name], "ld", _data(tmp_path), preset), "d0.pth",
                          7, 3)
         assert cfg.LIDAR_DISTILL.TEACHER_CKPT == "d0.pth"
         assert cfg.LIDAR_DISTILL.STAGE_EPOCHS == [7] + [3] * stages
@@ -109,15 +113,15 @@ def test_ld_gets_the_shared_source_model_and_one_epoch_count_per_stage(tmp_path)
 
 def _identities(tmp_path: Path, preset=None, data=None, configs=None, monkeypatch=None):
     if configs is not None:
-        monkeypatch.setattr(run_module, "ST3D_CONFIGS", configs)
+        monkeypatch.setattr(steps_module, "ST3D_CONFIGS", configs)
     run = run_module.RunContext(preset or load_run_preset("tiny"), tmp_path, None, 0, False,
                                 print)
     setting = run_module.SettingRun(run, "kitti_16s", 0, data or _data(tmp_path))
-    return {step: setting.identity(step) for step in run_module.STEPS}
+    return {step: setting.identity(step) for step in STEPS}
 
 
 def _changed(before: dict, after: dict) -> list:
-    return [step for step in run_module.STEPS if before[step] != after[step]]
+    return [step for step in STEPS if before[step] != after[step]]
 
 
 def test_a_step_identity_changes_exactly_with_what_it_computes_from(tmp_path):
@@ -136,7 +140,7 @@ def test_a_step_identity_changes_exactly_with_what_it_computes_from(tmp_path):
     bands = with_options(preset, overrides=["SELF_TRAIN.SCORE_THRESH", "[0.2]"])
     assert _changed(before, _identities(tmp_path, bands, data)) == ["st3d", "ld_st3d"]
     other_sim = replace(data, identity="another-sim-digest")
-    assert _changed(before, _identities(tmp_path, preset, other_sim)) == list(run_module.STEPS)
+    assert _changed(before, _identities(tmp_path, preset, other_sim)) == STEPS
     # where the data lies and where the output goes do not matter, only what they hold
     moved = replace(data, source_root=tmp_path / "elsewhere", target_root=tmp_path / "elsewhere")
     assert _identities(tmp_path / "out2", preset, moved) == before
@@ -165,12 +169,12 @@ def test_editing_a_config_file_or_its_base_re_runs_the_steps_that_read_it(tmp_pa
     assert _changed(edited_ld, target) == ["direct", "st3d", "ld_st3d", "oracle"]
     base.write_text(text + "\nOPTIMIZATION:\n    LR: 0.002\n")
     after = _identities(tmp_path, configs=st3d, monkeypatch=monkeypatch)
-    assert _changed(edited_ld, after) == list(run_module.STEPS)
+    assert _changed(edited_ld, after) == STEPS
 
 
 def _summary(setting: str, aps: dict, bev_shift: Optional[dict] = None) -> dict:
     bev_shift = bev_shift or {}
-    rows = [{"method": m, "label": run_module.STEPS[m][2],
+    rows = [{"method": m, "label": run_module.get_step(m).label,
              "AP_BEV": [b + 10 + bev_shift.get(m, 0) for b in a],
              "AP_3D": list(a), "wall_s": [61.0] * len(a), "cpu_s": [90.0] * len(a)}
             for m, a in aps.items()]
@@ -246,9 +250,10 @@ def test_tiny_run_end_to_end_then_resumed_without_training(tmp_path, tiny_sim_da
     def no_training(*args, **kwargs):
         raise AssertionError("a finished step was computed again")
 
-    real_progressive = run_module.run_progressive
-    for name in ("train_detector", "self_train", "run_progressive", "evaluate_on_target"):
-        monkeypatch.setattr(run_module, name, no_training)
+    real = {name: getattr(steps_module, name) for name in ("train_student", "evaluate_on_target")}
+    for name in ("train_detector", "train_student", "self_train", "get_method",
+                 "evaluate_on_target"):
+        monkeypatch.setattr(steps_module, name, no_training)
     assert main(command) == 0
     second = capsys.readouterr().out
     assert second.count("done earlier") == 7  # the source model and the six rows
@@ -256,7 +261,8 @@ def test_tiny_run_end_to_end_then_resumed_without_training(tmp_path, tiny_sim_da
 
     # a longer oracle re-runs the oracle alone, in a new folder, and says why
     old_oracle = (seed_dir / "oracle").resolve()
-    monkeypatch.setattr(run_module, "run_progressive", real_progressive)
+    for name, function in real.items():  # the oracle trains and is scored again
+        monkeypatch.setattr(steps_module, name, function)
     changed = replace(load_run_preset("tiny"), epochs={
         "SOURCE": 1, "LD_STAGE": 1, "SELF_TRAIN": 1, "ORACLE": 2})
     lines = []
@@ -265,6 +271,34 @@ def test_tiny_run_end_to_end_then_resumed_without_training(tmp_path, tiny_sim_da
     log = "\n".join(lines)
     assert log.count("done earlier") == 6
     assert "oracle (target labels): train with the 16* pseudo target's labels" in log
-    assert "changed since the earlier result: config.LIDAR_DISTILL.STAGE_EPOCHS: [1, 1] -> " \
-        "[1, 2]" in log
+    assert "changed since the earlier result: config.OPTIMIZATION.NUM_EPOCHS: 1 -> 2" in log
     assert (seed_dir / "oracle").resolve() != old_oracle and (old_oracle / "result.json").is_file()
+
+
+def test_a_pretraining_method_of_the_registry_joins_the_ladder(tmp_path, tiny_sim_data,
+                                                              monkeypatch):
+    """A third-party method registered with register_pretrain becomes a row through
+    pretrain_step: trained as `st3d-ld train --pretrain NAME` trains it, scored on the target;
+    SN is such a row, reading its SN block."""
+    from st3d_plugin.pretrain import registry as pretrain_registry
+    from st3d_plugin.pretrain.methods import source
+    from st3d_plugin.run import registry as step_registry
+
+    calls = []
+
+    def toy(job):
+        calls.append(job.output_dir)
+        return source(job)
+
+    monkeypatch.setitem(pretrain_registry._METHODS, "toy", toy)
+    monkeypatch.setitem(step_registry._STEPS, "toy", run_module.pretrain_step(
+        "toy", "toy pretraining", leaf="source_only"))
+    preset = with_options(load_run_preset("tiny"), methods=["toy"])
+    report = run_preset(preset, tmp_path / "out", tiny_sim_data, workers=0, progress=False,
+                        announce=lambda line: None)
+    row = report["settings"][0]["rows"][0]
+    assert row["label"] == "toy pretraining" and 0.0 <= row["AP_3D"][0] <= 100.0
+    assert len(calls) == 1 and calls[0].name.startswith("toy-")
+    sn = run_module.get_step("sn")
+    cfg = step_config(SETTINGS["cross"], "sn", _data(tmp_path, cross=True), load_run_preset("tiny"))
+    assert "SN" in sn.reads and len(cfg.SN.SIZE_RES) == 3

@@ -11,10 +11,15 @@ from st3d_plugin.sim.lidar import scan, sensor_from_profile
 from st3d_plugin.sim.raycast import Scene
 from st3d_plugin.sim.scene import SceneConfig, generate_scene
 
-PROFILES = ("kitti_hdl64e", "waymo_top", "nuscenes_hdl32e", "vlp16")
+# The profiles the docs and the sim presets name; every profile shipped is tested, these included.
+DOCUMENTED = ("kitti_hdl64e", "waymo_top", "nuscenes_hdl32e", "vlp16")
 
 
-@pytest.mark.parametrize("name", PROFILES)
+def test_the_documented_profiles_ship():
+    assert set(DOCUMENTED) <= set(available_profiles())
+
+
+@pytest.mark.parametrize("name", available_profiles())
 def test_every_profile_builds_a_sensor_matching_its_header(name):
     profile = load_profile(name)
     sensor = sensor_from_profile(profile)
@@ -24,8 +29,15 @@ def test_every_profile_builds_a_sensor_matching_its_header(name):
     assert abs(low - profile.vfov_deg[0]) < 2.0 and abs(high - profile.vfov_deg[1]) < 2.0
 
 
-def test_all_built_in_profiles_are_simulable():
-    assert set(PROFILES) <= set(available_profiles())
+@pytest.mark.parametrize("name", available_profiles())
+def test_every_built_in_profile_is_simulable(name):
+    """Each configs/sensors/*.yaml has a SIMULATION block that scans: its downward lasers hit a
+    flat ground in front of the sensor."""
+    sensor = sensor_from_profile(name)
+    points, ring = scan(_flat_world(), sensor, np.random.default_rng(0), (-0.2, 0.2))
+    assert points.shape[0] == ring.shape[0] > 0
+    assert points.dtype == np.float32 and points.shape[1] == 4
+    assert ring.max() < sensor.beams and np.all(sensor.elevation[ring] < 0)
 
 
 def test_hdl64e_table_has_two_blocks_not_a_linspace():

@@ -13,6 +13,7 @@ import filecmp
 import importlib.util
 import json
 import os
+import pickle
 import subprocess
 import sys
 import textwrap
@@ -129,7 +130,7 @@ def test_a_checkpoint_of_st3ds_own_training_code_is_a_teacher(st3d_copy: Path,
     save_checkpoint(checkpoint_state(model, optimizer, 1, 1), filename={str(path)[:-4]!r})
     print(json.dumps({{}}))
     """)
-    with pytest.raises(Exception, match="numpy"):  # what a bare weights-only read says
+    with pytest.raises(pickle.UnpicklingError, match="numpy"):  # what a bare weights-only read says
         torch.load(path, weights_only=True)
     state = load_checkpoint(path)
     assert state["optimizer_state"] and state["epoch"] == 1

@@ -20,7 +20,7 @@ LIDAR_DISTILL:
     TEACHER_MODE: null          # the mode TEACHER_CKPT was trained on (null: the full scan)
     INIT_STUDENT_FROM_TEACHER: True
     USE_MIMIC: True
-    BEAM_LABELS: ring           # the simulator's ring sidecar; 'default' labels from geometry
+    BEAM_LABELS: ring           # the simulator's ring sidecar, strict (docs/beams_labelling.md)
     OFFLINE_DIRS: null          # {'16*': folder from `st3d-ld beams downsample`} per mode
     TARGET_DATA_PATH: null      # null: evaluate on the source val split thinned to 16*
     DISTILL:

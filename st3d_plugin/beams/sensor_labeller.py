@@ -17,8 +17,8 @@ from typing import Callable, Optional
 
 import numpy as np
 
-from st3d_plugin.beams.labelling import (METHOD_ALIASES, OffsetLineBeams, empty_beams,
-                                         fit_beam_model, label_beams)
+from st3d_plugin.beams.label_checks import empty_beams
+from st3d_plugin.beams.labelling import METHOD_ALIASES, OffsetLineBeams, fit_beam_model, label_beams
 from st3d_plugin.beams.pointio import validate_points
 
 MIN_COVERAGE = 0.9

@@ -5,8 +5,10 @@ one table of AP_BEV / AP_3D (R40, moderate, Car IoU 0.7) with each step's wall t
 over several seeds and writes docs/benchmark.md and docs/img/benchmark_*.png (``--preset
 benchmark_long``: the same at a longer schedule, into docs/benchmark_long.md).
 
-Output under ``OUTPUT/<preset>/<setting>/seed_<s>/<step>/``; every finished step is reused, so
-rerunning the same command after a kill resumes. Presets: configs/run/*.yaml.
+Each step runs in ``OUTPUT/steps/<step>-<identity>/``, named by a digest of what it computes
+from, and ``OUTPUT/<preset>/<setting>/seed_<s>/<step>`` links to it: every finished step is
+reused, so rerunning the same command after a kill resumes, and a changed config or ``--set``
+re-runs exactly the steps that read it. Presets: configs/run/*.yaml.
 torch is imported inside the handler so ``st3d-ld`` starts fast.
 """
 from __future__ import annotations
@@ -63,11 +65,11 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--setting", nargs="+", default=None, metavar="NAME",
                         help="only these settings: kitti_32 kitti_32s kitti_16 kitti_16s cross")
     parser.add_argument("--methods", nargs="+", default=None, metavar="NAME",
-                        help="only these rows: source_val direct st3d ld ld_st3d oracle (the "
-                        "preset's outputs, so finished steps are reused)")
+                        help="only these rows: source_val direct st3d ld ld_st3d oracle sn "
+                        "(finished steps are reused)")
     parser.add_argument("--set", nargs="+", default=None, metavar="KEY VALUE",
-                        help="config overrides for every step, after the preset's SET (a "
-                        "changed step needs another --output: stored steps are not overwritten)")
+                        help="config overrides for every step, after the preset's SET (the "
+                        "steps that read a changed key re-run, the others are reused)")
     parser.add_argument("--seeds", type=int, default=None, metavar="N",
                         help="number of seeds (default: the preset's)")
     parser.add_argument("--workers", type=int, default=2, help="data-loader worker processes "

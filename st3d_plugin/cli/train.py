@@ -16,11 +16,13 @@ from __future__ import annotations
 import argparse
 import logging
 import math
+import sys
 import time
 from pathlib import Path
 from typing import Any
 
 from st3d_plugin.config import apply_overrides, load_config
+from st3d_plugin.engine.results_log import RESULTS_LOGGER, is_result  # no torch
 
 LOGGER_NAME = "st3d_plugin"
 
@@ -48,21 +50,43 @@ def read_config(args: argparse.Namespace) -> Any:
     return apply_overrides(load_config(args.cfg_file), args.set_cfgs)
 
 
-def setup_logging(log_file: Path, is_main: bool) -> logging.Logger:
-    """INFO to the console and ``log_file`` on rank 0; other ranks print warnings only."""
-    logger = logging.getLogger(LOGGER_NAME)
-    logger.setLevel(logging.INFO if is_main else logging.WARNING)
-    formatter = logging.Formatter("%(asctime)s %(levelname)s %(message)s")
-    handlers: list = [logging.StreamHandler()]
-    if is_main:
-        log_file.parent.mkdir(parents=True, exist_ok=True)
-        handlers.append(logging.FileHandler(log_file))
+class _Stdout(logging.Handler):
+    """Records as they are on the current ``sys.stdout`` (looked up per record, so a
+    redirected stdout gets them)."""
+
+    def emit(self, record: logging.LogRecord) -> None:
+        try:
+            sys.stdout.write(self.format(record) + "\n")
+            sys.stdout.flush()
+        except Exception:  # logging's own rule: a broken stream must not end the run
+            self.handleError(record)
+
+
+def _replace_handlers(logger: logging.Logger, handlers: list) -> None:
     for handler in list(logger.handlers):
         logger.removeHandler(handler)
         handler.close()
     for handler in handlers:
-        handler.setFormatter(formatter)
         logger.addHandler(handler)
+
+
+def setup_logging(log_file: Path, is_main: bool) -> logging.Logger:
+    """INFO to the console (stderr) and ``log_file`` on rank 0; other ranks print warnings
+    only. Results (evaluation tables, an LD run's summary: ``engine.results_log``) go to stdout
+    as they are, and to ``log_file``, not to the stderr console."""
+    logger = logging.getLogger(LOGGER_NAME)
+    logger.setLevel(logging.INFO if is_main else logging.WARNING)
+    formatter = logging.Formatter("%(asctime)s %(levelname)s %(message)s")
+    console = logging.StreamHandler()
+    console.addFilter(lambda record: not is_result(record))
+    handlers: list = [console]
+    if is_main:
+        log_file.parent.mkdir(parents=True, exist_ok=True)
+        handlers.append(logging.FileHandler(log_file))
+    for handler in handlers:
+        handler.setFormatter(formatter)
+    _replace_handlers(logger, handlers)
+    _replace_handlers(logging.getLogger(RESULTS_LOGGER), [_Stdout()])
     return logger
 
 
@@ -77,6 +101,7 @@ def minutes(text: str) -> float:
 def cmd_train(args: argparse.Namespace) -> int:
     cfg = read_config(args)
     from st3d_plugin.engine.distributed import init_distributed, shutdown_distributed
+    from st3d_plugin.engine.options import TrainOptions
     from st3d_plugin.engine.pipeline import output_dir_for
     from st3d_plugin.pretrain import PretrainJob, get_method
 
@@ -88,26 +113,22 @@ def cmd_train(args: argparse.Namespace) -> int:
     logger = setup_logging(output_dir / f"log_train_{time.strftime('%Y%m%d-%H%M%S')}.txt",
                            context.is_main)
     logger.info("st3d-ld train --cfg_file %s --set %s", args.cfg_file, " ".join(args.set_cfgs))
+    options = TrainOptions(context, batch_size=args.batch_size, workers=args.workers,
+                           seed=args.seed, max_ckpt_save_num=args.max_ckpt_save_num,
+                           ckpt_save_interval_minutes=args.ckpt_save_interval_minutes)
     try:
         if self_training and args.ckpt is not None:
             pretrained, message = Path(args.ckpt), f"self-training from --ckpt {args.ckpt}"
         else:
-            result = method(PretrainJob(cfg, output_dir, context, batch_size=args.batch_size,
-                                        epochs=args.epochs, workers=args.workers,
-                                        seed=args.seed, init_ckpt=args.ckpt,
-                                        max_ckpt_save_num=args.max_ckpt_save_num,
-                                        stage_ckpt=args.stage_ckpt,
-                                        ckpt_save_interval_minutes=args.ckpt_save_interval_minutes))
+            result = method(PretrainJob(cfg, output_dir, options, epochs=args.epochs,
+                                        init_ckpt=args.ckpt, stage_ckpt=args.stage_ckpt))
             pretrained, message = result.checkpoint, result.message
         if self_training:
             from st3d_plugin.selftrain.loop import self_train
 
             if context.is_main:
                 print(message)
-            adapted = self_train(cfg, pretrained, output_dir / "self_train", context,
-                                 batch_size=args.batch_size, workers=args.workers,
-                                 seed=args.seed, max_ckpt_save_num=args.max_ckpt_save_num,
-                                 ckpt_save_interval_minutes=args.ckpt_save_interval_minutes)
+            adapted = self_train(cfg, pretrained, output_dir / "self_train", options)
             message = f"self-training done; final model {adapted.checkpoint}"
     finally:
         shutdown_distributed()

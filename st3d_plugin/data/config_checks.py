@@ -10,28 +10,16 @@ as the first ``float()`` or comparison in a worker.
 """
 from __future__ import annotations
 
-import numbers
 from typing import Any, Callable, Mapping, Optional, Sequence, Tuple
 
 from easydict import EasyDict
 
+from st3d_plugin.checks import is_int, is_list, is_number  # the predicates' one home
 from st3d_plugin.config import REQUIRED, KeyTable, resolve_keys
 from st3d_plugin.errors import InputError
 
 Spec = Tuple[Any, Callable[[Any], bool], str]
 _COUNT_WORDS = {2: "two", 3: "three", 6: "six"}
-
-
-def is_number(value: Any) -> bool:
-    return isinstance(value, numbers.Real) and not isinstance(value, bool)
-
-
-def is_int(value: Any) -> bool:
-    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
-
-
-def is_list(value: Any) -> bool:
-    return isinstance(value, (list, tuple))
 
 
 def _bounds(low: Optional[float], high: Optional[float], low_open: bool

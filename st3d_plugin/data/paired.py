@@ -13,9 +13,10 @@ Each scan is range-masked, shuffled and voxelised on its own by the wrapped data
 
 The student sample keeps the standard keys; the teacher's sample sits under ``teacher``. The
 teacher reads the full scan, or a denser pseudo scan (``teacher_stage``: stage j-1 of a
-progressive chain). Beam labels come from the ring sidecar when ``beam_labels='ring'`` and the
-frame has one, else from the named labeller (``default`` without a sidecar; fitted once on the
-split's first frame and checked per frame, see ``SensorLabeller``). The stride pick is
+progressive chain). Beam labels come from ``beam_labels``, a ``BEAM_LABELS`` value
+(:mod:`st3d_plugin.beams.label_source`; by default the ring sidecar where the frame has one, else
+the default labeller, fitted once on the split's first frame and checked per frame, see
+``SensorLabeller``). The stride pick is
 seeded by ``frame_seed(frame_id, seed)``, so a frame's pseudo scan is the same in every epoch,
 worker and run. The dataset modules stay numpy only; torch is imported in the collation only.
 """
@@ -24,15 +25,14 @@ from __future__ import annotations
 import json
 from functools import partial
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Dict, List, Mapping, Optional, Sequence
+from typing import TYPE_CHECKING, Any, Dict, List, Mapping, Optional, Sequence, Union
 
 import numpy as np
 
 from st3d_plugin.beams.downsample import frame_seed, select_points
-from st3d_plugin.beams.labelling import METHOD_ALIASES, METHODS, ring_beams
+from st3d_plugin.beams.label_source import DEFAULT_BEAM_LABELS, BeamLabelSource
 from st3d_plugin.beams.plan import Stage
 from st3d_plugin.beams.pointio import read_points
-from st3d_plugin.beams.sensor_labeller import SensorLabeller
 from st3d_plugin.data.augmentation import AugmentationRecord
 from st3d_plugin.data.kitti_dataset import KittiDataset, PathLike, RawFrame, fov_mask
 from st3d_plugin.data.processor import take_points
@@ -73,10 +73,12 @@ class MiddleDomainDataset:
     ``offline_dirs`` maps stage names (``16*``) to folders of pre-downsampled scans used instead
     of online downsampling. With ``with_teacher=False`` samples carry the stage scan only
     (evaluation on a pseudo low-beam split, density alignment without distillation).
+    ``beam_labels``: a ``BEAM_LABELS`` value, or one parsed with the name of its key.
     """
 
     def __init__(self, base: KittiDataset, stage: Stage, *, teacher_stage: Optional[Stage] = None,
-                 beam_labels: str = "ring", offline_dirs: Optional[Mapping[str, PathLike]] = None,
+                 beam_labels: Union[str, BeamLabelSource] = DEFAULT_BEAM_LABELS,
+                 offline_dirs: Optional[Mapping[str, PathLike]] = None,
                  with_teacher: bool = True, seed: int = 0) -> None:
         if teacher_stage is not None:
             if teacher_stage.source_beams != stage.source_beams:
@@ -86,20 +88,17 @@ class MiddleDomainDataset:
             if teacher_stage.beams < stage.beams:
                 raise InputError(f"teacher stage {teacher_stage.name} has fewer beams than the "
                                  f"student's {stage.name}: the teacher should see the denser scan")
-        known = sorted(set(METHODS) | set(METHOD_ALIASES))
-        if beam_labels not in known:
-            raise InputError(f"BEAM_LABELS={beam_labels!r} is unknown; known: {known}")
+        self.beam_labels = beam_labels if isinstance(beam_labels, BeamLabelSource) else \
+            BeamLabelSource.parse(beam_labels)
         self.base = base
         self.stage = stage
         self.teacher_stage = teacher_stage
-        self.beam_labels = beam_labels
         self.with_teacher = with_teacher
         self.seed = int(seed)
         # the default labeller is fitted once, on the split's first frame, and checked per frame
         first = min(base.frame_ids) if len(base) else None
-        self.labeller = SensorLabeller(
-            stage.source_beams, "default" if beam_labels == "ring" else beam_labels,
-            reference=None if first is None else partial(base.get_lidar, first),
+        self.labeller = self.beam_labels.labeller(
+            stage.source_beams, reference=None if first is None else partial(base.get_lidar, first),
             reference_name=f"frame {first}", seed=self.seed)
         used = {stage.name: stage}
         if teacher_stage is not None:
@@ -164,13 +163,11 @@ class MiddleDomainDataset:
                          f"training/velodyne/{frame_id}.bin and {frame_id}.bin)")
 
     def _labels(self, raw: np.ndarray, ring: Optional[np.ndarray], frame_id: str) -> np.ndarray:
-        """The sidecar's lasers as they are (a camera-cropped scan may miss whole lasers, which
-        ``label_beams`` rejects as a failed labelling), else the configured labeller."""
-        source = f"frame {frame_id}"
-        if self.beam_labels == "ring" and ring is not None:
-            return ring_beams(ring, self.stage.source_beams, len(raw), source)
-        return self.labeller.labels(raw, ring=ring, seed=frame_seed(frame_id, self.seed),
-                                    source=source)
+        """The frame's beam labels by ``beam_labels`` (read labels as they are: a camera-cropped
+        scan may miss whole lasers, which ``label_beams`` rejects as a failed labelling)."""
+        return self.beam_labels.labels(raw, self.stage.source_beams, ring,
+                                       seed=frame_seed(frame_id, self.seed),
+                                       source=f"frame {frame_id}", labeller=self.labeller)
 
     def _pseudo_scans(self, frame: RawFrame, stages: Sequence[Stage]
                       ) -> Dict[str, Dict[str, Any]]:

@@ -24,55 +24,39 @@ import torch
 from easydict import EasyDict
 from torch import nn
 
+from st3d_plugin.checks import is_bool, is_int, is_list, is_number
+from st3d_plugin.config import KeyTable, resolve_keys
 from st3d_plugin.distill.roi_head import LightRoIHead
 from st3d_plugin.distill.roi_pooling import roi_grid_pool
 from st3d_plugin.distill.roi_sampler import RoISamples, sample_rois, select_proposals
+from st3d_plugin.engine.device import batch_to_device
 from st3d_plugin.engine.hooks import HookBase
-from st3d_plugin.engine.trainer import batch_to_device
-from st3d_plugin.config import KeyTable, resolve_keys
 from st3d_plugin.errors import InputError
 
 MIMIC_REGIONS = ("roi", "gt", "all")
 
 
-def _positive_int(value: Any) -> bool:
-    return isinstance(value, int) and not isinstance(value, bool) and value >= 1
-
-
-def _unit(value: Any) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool) and 0.0 <= value <= 1.0
-
-
-def _non_negative(value: Any) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool) and value >= 0.0
-
-
-def _channels(value: Any) -> bool:
-    return isinstance(value, (list, tuple)) and all(_positive_int(v) for v in value)
-
-
-# key -> (default, check, what the check wants)
-
-# the one place the DISTILL keys are declared
+# key -> (default, check, what the check wants); the one place the DISTILL keys are declared
 DISTILL_KEYS: KeyTable = {
-    "LOSS_WEIGHT": (1.0, _non_negative, "a number >= 0"),
+    "LOSS_WEIGHT": (1.0, lambda v: is_number(v, 0), "a number >= 0"),
     "MIMIC_REGION": ("roi", lambda v: v in MIMIC_REGIONS, f"one of {list(MIMIC_REGIONS)}"),
-    "GRID_SIZE": (7, _positive_int, "an int >= 1"),
-    "NMS_PRE_MAXSIZE": (9000, _positive_int, "an int >= 1"),
-    "NMS_POST_MAXSIZE": (512, _positive_int, "an int >= 1"),
-    "NMS_THRESH": (0.8, _unit, "in [0, 1]"),
-    "ROI_PER_IMAGE": (128, _positive_int, "an int >= 1"),
-    "FG_RATIO": (0.5, _unit, "in [0, 1]"),
-    "REG_FG_THRESH": (0.55, _unit, "in [0, 1]"),
-    "CLS_BG_THRESH_LO": (0.1, _unit, "in [0, 1]"),
-    "HARD_BG_RATIO": (0.8, _unit, "in [0, 1]"),
-    "SAMPLE_ROI_BY_EACH_CLASS": (True, lambda v: isinstance(v, bool), "a bool"),
+    "GRID_SIZE": (7, lambda v: is_int(v, 1), "an int >= 1"),
+    "NMS_PRE_MAXSIZE": (9000, lambda v: is_int(v, 1), "an int >= 1"),
+    "NMS_POST_MAXSIZE": (512, lambda v: is_int(v, 1), "an int >= 1"),
+    "NMS_THRESH": (0.8, lambda v: is_number(v, 0, 1), "in [0, 1]"),
+    "ROI_PER_IMAGE": (128, lambda v: is_int(v, 1), "an int >= 1"),
+    "FG_RATIO": (0.5, lambda v: is_number(v, 0, 1), "in [0, 1]"),
+    "REG_FG_THRESH": (0.55, lambda v: is_number(v, 0, 1), "in [0, 1]"),
+    "CLS_BG_THRESH_LO": (0.1, lambda v: is_number(v, 0, 1), "in [0, 1]"),
+    "HARD_BG_RATIO": (0.8, lambda v: is_number(v, 0, 1), "in [0, 1]"),
+    "SAMPLE_ROI_BY_EACH_CLASS": (True, is_bool, "a bool"),
     "ROI_HEAD": (None, lambda v: v is None or isinstance(v, Mapping), "a mapping (ROI_HEAD_KEYS)"),
 }
 ROI_HEAD_KEYS: KeyTable = {
-    "ENABLED": (False, lambda v: isinstance(v, bool), "a bool"),
-    "LOSS_WEIGHT": (1.0, _non_negative, "a number >= 0"),
-    "FC_CHANNELS": ([256, 256], _channels, "a list of ints >= 1"),
+    "ENABLED": (False, is_bool, "a bool"),
+    "LOSS_WEIGHT": (1.0, lambda v: is_number(v, 0), "a number >= 0"),
+    "FC_CHANNELS": ([256, 256], lambda v: is_list(v) and all(is_int(c, 1) for c in v),
+                    "a list of ints >= 1"),
 }
 
 

@@ -24,65 +24,61 @@ from __future__ import annotations
 
 import json
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 
 import torch
 from easydict import EasyDict
 
+from st3d_plugin.beams.label_source import BEAM_LABELS_KEY
 from st3d_plugin.beams.plan import Stage, parse_mode, plan_stages
 from st3d_plugin.beams.profiles import load_profile
+from st3d_plugin.checks import is_bool, is_int, is_list, is_name, is_optional_name
 from st3d_plugin.config import KeyTable, resolve_keys
 from st3d_plugin.data.loader import build_dataloader
 from st3d_plugin.data.paired import MiddleDomainDataset, paired_loader
 from st3d_plugin.distill.mimic import MimicHook, resolve_distill_config
-from st3d_plugin.engine.checkpoint import checkpoint_name
-from st3d_plugin.engine.distributed import DistContext, seed_everything
+from st3d_plugin.distill.stage_chain import PlanRecord, StageJob, run_stage_chain
+from st3d_plugin.engine.distributed import seed_everything
 from st3d_plugin.engine.evaluation import evaluate
-from st3d_plugin.engine.optimization import build_optimizer, build_scheduler
-from st3d_plugin.engine.pipeline import TRAINING_SECTIONS, load_weights, train_detector
+from st3d_plugin.engine.factory import build_trainer
+from st3d_plugin.engine.options import TrainOptions
+from st3d_plugin.engine.pipeline import (TRAINING_SECTIONS, load_weights,
+                                         resolve_batch_and_epochs, train_detector)
+from st3d_plugin.engine.results_log import log_result
 from st3d_plugin.engine.run_record import claim_run_dir
-from st3d_plugin.engine.trainer import DEFAULT_CKPT_SAVE_INTERVAL_MINUTES, Trainer, loop_options
+from st3d_plugin.engine.trainer import Trainer
 from st3d_plugin.errors import InputError
 from st3d_plugin.fileio import atomic_write_text
 from st3d_plugin.models.build import build_detector
 
 LOGGER = logging.getLogger(__name__)
 LD_SECTIONS = TRAINING_SECTIONS + ("LIDAR_DISTILL",)  # what the stages read
-PLAN_NAME = "plan.json"  # the stages, options and config digest this run was started with
 SUMMARY_METRICS = (("bev", "R40", "moderate"), ("3d", "R40", "moderate"))
-
-
-def _is_int(value: Any, low: int = 1) -> bool:
-    return isinstance(value, int) and not isinstance(value, bool) and value >= low
-
-
-def _optional_str(value: Any) -> bool:
-    return value is None or (isinstance(value, str) and bool(value))
 
 
 # key: (default, check, what the check wants); the one place the LIDAR_DISTILL keys are declared
 LD_KEYS: KeyTable = {
-    "SOURCE_PROFILE": (None, lambda v: isinstance(v, str) and bool(v), "a sensor profile name"),
-    "TARGET_PROFILE": (None, _optional_str, "a sensor profile name or null"),
-    "TARGET_MODE": (None, _optional_str, "a mode such as 16* or null"),
-    "STAGES": (None, lambda v: v is None or (isinstance(v, (list, tuple)) and len(v) > 0
+    "SOURCE_PROFILE": (None, is_name, "a sensor profile name"),
+    "TARGET_PROFILE": (None, is_optional_name, "a sensor profile name or null"),
+    "TARGET_MODE": (None, is_optional_name, "a mode such as 16* or null"),
+    "STAGES": (None, lambda v: v is None or (is_list(v) and len(v) > 0
                                              and all(isinstance(m, str) for m in v)),
                "a non-empty list of modes (e.g. ['32', '16*']) or null"),
-    "STAGE_EPOCHS": (None, lambda v: v is None or _is_int(v) or (
-        isinstance(v, (list, tuple)) and len(v) > 0 and all(_is_int(e) for e in v)),
+    "STAGE_EPOCHS": (None, lambda v: v is None or is_int(v, 1) or (
+        is_list(v) and len(v) > 0 and all(is_int(e, 1) for e in v)),
                      "an int >= 1, a list of them (teacher first, then each stage) or null "
                      "(OPTIMIZATION.NUM_EPOCHS)"),
-    "TEACHER_CKPT": (None, _optional_str, "a checkpoint path or null"),
-    "TEACHER_MODE": (None, _optional_str, "the mode of the scans TEACHER_CKPT was trained on, "
-                                          "or null (the full source scan)"),
-    "INIT_STUDENT_FROM_TEACHER": (True, lambda v: isinstance(v, bool), "a bool"),
-    "USE_MIMIC": (True, lambda v: isinstance(v, bool), "a bool"),
-    "BEAM_LABELS": ("ring", lambda v: isinstance(v, str), "a beam labelling method name"),
+    "TEACHER_CKPT": (None, is_optional_name, "a checkpoint path or null"),
+    "TEACHER_MODE": (None, is_optional_name, "the mode of the scans TEACHER_CKPT was trained "
+                                             "on, or null (the full source scan)"),
+    "INIT_STUDENT_FROM_TEACHER": (True, is_bool, "a bool"),
+    "USE_MIMIC": (True, is_bool, "a bool"),
+    "BEAM_LABELS": BEAM_LABELS_KEY,  # st3d_plugin.beams.label_source: one grammar
     "OFFLINE_DIRS": (None, lambda v: v is None or (isinstance(v, Mapping) and all(
         isinstance(p, str) for p in v.values())), "a mapping of mode -> folder, or null"),
-    "TARGET_DATA_PATH": (None, _optional_str, "a KITTI-layout root or null"),
+    "TARGET_DATA_PATH": (None, is_optional_name, "a KITTI-layout root or null"),
     "DISTILL": (None, lambda v: v is None or isinstance(v, Mapping), "a mapping"),
 }
 
@@ -139,42 +135,18 @@ def stage_epochs(ld: Mapping, num_stages: int, default: int) -> List[int]:
     return list(value)
 
 
-def stage_dir_name(index: int, stage: Optional[Stage]) -> str:
-    name = "source" if stage is None else stage.name.replace("*", "s")
-    return f"stage_{index}_{name}"
-
-
-def picked_checkpoint(stage_dir: Path, epochs: int, stage_ckpt: Optional[int]) -> Path:
-    """The checkpoint a stage hands on: its last epoch, or epoch ``stage_ckpt``."""
-    epoch = epochs if stage_ckpt is None else stage_ckpt
-    if not 1 <= epoch <= epochs:
-        raise InputError(f"--stage_ckpt={stage_ckpt} should lie in [1, {epochs}] (the stage's "
-                         "epochs)")
-    return stage_dir / "ckpt" / checkpoint_name(epoch)
-
-
 @dataclass(frozen=True)
-class RunOptions:
-    """What every stage's training and evaluation share."""
+class RunOptions(TrainOptions):
+    """The options every stage's training and evaluation share (a :class:`TrainOptions`), and
+    the one of the LD run: ``stage_ckpt``, the epoch each stage hands on (None: its last)."""
 
-    context: DistContext
-    batch_size: Optional[int] = None  # total over processes; None: BATCH_SIZE_PER_GPU each
-    workers: int = 2
-    seed: int = 666
     stage_ckpt: Optional[int] = None
-    max_ckpt_save_num: int = 30
-    progress: bool = True
-    ckpt_save_interval_minutes: float = DEFAULT_CKPT_SAVE_INTERVAL_MINUTES
 
-
-def _per_process_batch(cfg: Mapping, options: RunOptions) -> int:
-    world = options.context.world_size
-    total = options.batch_size if options.batch_size is not None else \
-        cfg["OPTIMIZATION"]["BATCH_SIZE_PER_GPU"] * world
-    if total < world or total % world:
-        raise InputError(f"batch_size={total} should be a positive multiple of the {world} "
-                         "processes")
-    return total // world
+    @classmethod
+    def of(cls, options: TrainOptions, stage_ckpt: Optional[int] = None) -> "RunOptions":
+        """``options`` with the LD run's ``stage_ckpt``."""
+        return cls(**{f.name: getattr(options, f.name) for f in fields(TrainOptions)},
+                   stage_ckpt=stage_ckpt)
 
 
 def _model(cfg: Mapping, dataset: Any, ckpt: Optional[Path], device: torch.device
@@ -187,7 +159,7 @@ def _model(cfg: Mapping, dataset: Any, ckpt: Optional[Path], device: torch.devic
 
 def train_student(cfg: Mapping, ld: Mapping, stage_dir: Path, stage: Stage,
                   teacher_stage: Optional[Stage], teacher_ckpt: Optional[Path],
-                  init_ckpt: Optional[Path], epochs: int, options: RunOptions) -> Trainer:
+                  init_ckpt: Optional[Path], epochs: int, options: TrainOptions) -> Trainer:
     """One stage: the paired middle-domain loader, the student (from ``init_ckpt``), and the
     MimicHook with the frozen teacher (USE_MIMIC); resumes from ``stage_dir/ckpt``."""
     context = options.context
@@ -198,10 +170,11 @@ def train_student(cfg: Mapping, ld: Mapping, stage_dir: Path, stage: Stage,
             teacher_stage.name, "teacher_ckpt": None if teacher_ckpt is None else str(teacher_ckpt),
             "init_ckpt": None if init_ckpt is None else str(init_ckpt)}, LD_SECTIONS)
     seed_everything(options.seed + context.rank)
-    base, loader, _ = build_dataloader(cfg["DATA_CONFIG"], cfg["CLASS_NAMES"],
-                                       _per_process_batch(cfg, options), training=True,
-                                       workers=options.workers, dist=context.distributed,
-                                       seed=options.seed)
+    per_process, _ = resolve_batch_and_epochs(cfg["OPTIMIZATION"], context, options.batch_size,
+                                              epochs)
+    base, loader, _ = build_dataloader(cfg["DATA_CONFIG"], cfg["CLASS_NAMES"], per_process,
+                                       training=True, workers=options.workers,
+                                       dist=context.distributed, seed=options.seed)
     paired = MiddleDomainDataset(base, stage, teacher_stage=teacher_stage,
                                  beam_labels=ld["BEAM_LABELS"], offline_dirs=ld["OFFLINE_DIRS"],
                                  with_teacher=ld["USE_MIMIC"], seed=options.seed)
@@ -212,23 +185,16 @@ def train_student(cfg: Mapping, ld: Mapping, stage_dir: Path, stage: Stage,
         hooks.append(MimicHook(_model(cfg, base, teacher_ckpt, context.device), ld["DISTILL"],
                                point_cloud_range=list(base.point_cloud_range),
                                voxel_size=list(base.voxel_size)))
-    optim_cfg = cfg["OPTIMIZATION"]
-    optimizer = build_optimizer(model, optim_cfg)
-    scheduler = build_scheduler(optimizer, len(loader), epochs, optim_cfg)
+    trainer = build_trainer(model, loader, cfg["OPTIMIZATION"], epochs, stage_dir, options,
+                            hooks=hooks)
     LOGGER.info("stage %s: %d frames, %d iterations per epoch, %d epochs, teacher %s, init %s",
                 stage.name, len(paired), len(loader), epochs, teacher_ckpt, init_ckpt)
-    trainer = Trainer(model, optimizer, scheduler, loader, epochs, ckpt_dir=stage_dir / "ckpt",
-                      tensorboard_dir=stage_dir / "tensorboard", hooks=hooks,
-                      **loop_options(optim_cfg),
-                      max_ckpt_save_num=options.max_ckpt_save_num, context=context,
-                      progress=options.progress,
-                      ckpt_save_interval_minutes=options.ckpt_save_interval_minutes)
     trainer.train()
     return trainer
 
 
 def evaluate_stage(cfg: Mapping, ld: Mapping, ckpt: Path, final_stage: Stage, out_dir: Path,
-                   options: RunOptions) -> Dict[str, Any]:
+                   options: TrainOptions) -> Dict[str, Any]:
     """KITTI AP of ``ckpt`` on the target: TARGET_DATA_PATH's test split, else the source's test
     split downsampled to ``final_stage``."""
     batch = cfg["OPTIMIZATION"].get("BATCH_SIZE_PER_GPU", 1)
@@ -245,9 +211,10 @@ def evaluate_stage(cfg: Mapping, ld: Mapping, ckpt: Path, final_stage: Stage, ou
                     options.progress)
 
 
-def _stage_eval(cfg: Mapping, ld: Mapping, index: int, stage: Optional[Stage], ckpt: Path,
-                stage_dir: Path, final_stage: Stage, options: RunOptions) -> Dict[str, Any]:
+def _stage_eval(cfg: Mapping, ld: Mapping, job: StageJob, final_stage: Stage,
+                options: TrainOptions) -> Dict[str, Any]:
     """The stage's eval JSON, computed unless already there for the same checkpoint."""
+    index, stage, ckpt, stage_dir = job.index, job.stage, job.checkpoint, job.stage_dir
     path = stage_dir / "stage_eval.json"
     target = ld["TARGET_DATA_PATH"] or f"pseudo {final_stage.name} of the source test split"
     if path.is_file():
@@ -287,13 +254,12 @@ class ProgressiveResult:
 
 
 def run_progressive(cfg: Mapping, run_dir: Path, options: RunOptions) -> ProgressiveResult:
-    """Algorithm 1 end to end; the per-stage records also go to summary.json."""
+    """Algorithm 1 end to end (:func:`~st3d_plugin.distill.stage_chain.run_stage_chain`), each
+    stage evaluated; the per-stage records also go to summary.json, the table to summary.txt and
+    to the results log."""
     ld = resolve_ld_config(cfg.get("LIDAR_DISTILL"))
     source_beams, stages = plan_from_config(ld)
     epochs = stage_epochs(ld, len(stages), cfg["OPTIMIZATION"]["NUM_EPOCHS"])
-    if options.stage_ckpt is not None and options.stage_ckpt > min(epochs):
-        raise InputError(f"--stage_ckpt={options.stage_ckpt} should be <= every stage's epochs "
-                         f"{epochs}")
     teacher_stage = None if ld["TEACHER_MODE"] is None else \
         parse_mode(ld["TEACHER_MODE"], source_beams)
     if teacher_stage is not None and ld["TEACHER_CKPT"] is None:
@@ -304,51 +270,27 @@ def run_progressive(cfg: Mapping, run_dir: Path, options: RunOptions) -> Progres
             "teacher_ckpt": ld["TEACHER_CKPT"], "teacher_mode": ld["TEACHER_MODE"],
             "stage_ckpt": options.stage_ckpt, "batch_size": options.batch_size,
             "seed": options.seed}
-    if options.context.is_main:  # a rerun must continue the same plan and config
-        claim_run_dir(run_dir, cfg, plan, LD_SECTIONS, record_name=PLAN_NAME)
     LOGGER.info("LiDAR Distillation: %d-beam source -> %s", source_beams,
                 " -> ".join(st.name for st in stages))
-    final = stages[-1]
-    teacher_dir = run_dir / stage_dir_name(0, None)
-    if ld["TEACHER_CKPT"] is not None:
-        ckpt = Path(ld["TEACHER_CKPT"])
-    else:
-        ckpt = picked_checkpoint(teacher_dir, epochs[0], options.stage_ckpt)
-        if ckpt.is_file():
-            LOGGER.info("stage 0 (teacher on the source) done: %s", ckpt)
-        else:
-            train_detector(cfg, teacher_dir, options.context, batch_size=options.batch_size,
-                           epochs=epochs[0], workers=options.workers, seed=options.seed,
-                           max_ckpt_save_num=options.max_ckpt_save_num,
-                           progress=options.progress,
-                           ckpt_save_interval_minutes=options.ckpt_save_interval_minutes)
-            _require(ckpt)
-    records = []
-    if options.context.is_main:
-        records.append(_stage_eval(cfg, ld, 0, None, ckpt, teacher_dir, final, options))
-    previous, previous_stage = ckpt, teacher_stage
-    for index, stage in enumerate(stages, start=1):
-        stage_dir = run_dir / stage_dir_name(index, stage)
-        ckpt = picked_checkpoint(stage_dir, epochs[index], options.stage_ckpt)
-        if ckpt.is_file():
-            LOGGER.info("stage %d (%s) done: %s", index, stage.name, ckpt)
-        else:
-            train_student(cfg, ld, stage_dir, stage, previous_stage, previous,
-                          previous if ld["INIT_STUDENT_FROM_TEACHER"] else None, epochs[index], options)
-            _require(ckpt)
-        if options.context.is_main:
-            records.append(_stage_eval(cfg, ld, index, stage, ckpt, stage_dir, final, options))
-        previous, previous_stage = ckpt, stage
-    if options.context.is_main:
+    is_main = options.context.is_main
+    records: List[Dict[str, Any]] = []
+
+    def evaluated(job: StageJob, trained: bool) -> None:
+        if is_main:
+            records.append(_stage_eval(cfg, ld, job, stages[-1], options))
+
+    jobs = run_stage_chain(
+        run_dir, stages, epochs, record=PlanRecord(cfg, plan, LD_SECTIONS), is_main=is_main,
+        train_teacher=lambda job: train_detector(cfg, job.stage_dir, options, epochs=job.epochs),
+        train_student=lambda job: train_student(cfg, ld, job.stage_dir, job.stage,
+                                                job.teacher_stage, job.teacher_ckpt,
+                                                job.init_ckpt, job.epochs, options),
+        after_stage=evaluated, teacher_ckpt=ld["TEACHER_CKPT"], teacher_stage=teacher_stage,
+        stage_ckpt=options.stage_ckpt, init_from_teacher=ld["INIT_STUDENT_FROM_TEACHER"])
+    if is_main:
         table = summary_table(records, cfg["CLASS_NAMES"])
         atomic_write_text(run_dir / "summary.json", json.dumps(
             {"plan": plan, "stages": records}, indent=2, sort_keys=True) + "\n")
         atomic_write_text(run_dir / "summary.txt", table)
-        print(table, end="")
-    return ProgressiveResult(previous, records)
-
-
-def _require(ckpt: Path) -> None:
-    if not ckpt.is_file():
-        raise InputError(f"{ckpt}: the stage finished without this checkpoint (pruned by "
-                         "--max_ckpt_save_num?); keep more checkpoints or pick another epoch")
+        log_result(table.rstrip("\n"))
+    return ProgressiveResult(jobs[-1].checkpoint, records)

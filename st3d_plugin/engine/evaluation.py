@@ -1,8 +1,9 @@
 """Inference over a loader, then the dataset's KITTI evaluation; detections and results on disk.
 
 Writes ``final_result/data/<frame_id>.txt`` (KITTI detection files, one per frame),
-``result.json`` (``results[class][metric][R11|R40][difficulty]``, AP in percent) and the printed
-table ``result.txt`` under the output folder, all atomically, and returns the result dict.
+``result.json`` (``results[class][metric][R11|R40][difficulty]``, AP in percent) and the table
+``result.txt`` under the output folder, all atomically, logs the table as a result
+(:mod:`st3d_plugin.engine.results_log`; the command line shows it) and returns the result dict.
 """
 from __future__ import annotations
 
@@ -15,7 +16,8 @@ from typing import Any, Dict, Iterable, List, Sequence
 import torch
 from tqdm import tqdm
 
-from st3d_plugin.engine.trainer import batch_to_device
+from st3d_plugin.engine.device import batch_to_device
+from st3d_plugin.engine.results_log import log_result
 from st3d_plugin.eval.kitti import format_results
 from st3d_plugin.fileio import atomic_write_text
 
@@ -56,6 +58,6 @@ def evaluate(model: torch.nn.Module, loader: Iterable, dataset: Any, class_names
     table = format_results(results)
     atomic_write_text(output_dir / "result.json", json.dumps(results, indent=2, sort_keys=True))
     atomic_write_text(output_dir / "result.txt", table)
-    print(table)
+    log_result(table)
     LOGGER.info("evaluated %d frames; results in %s", len(det_annos), output_dir / "result.json")
     return results

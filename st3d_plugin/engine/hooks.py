@@ -6,30 +6,85 @@ ROI head) hands their module to ``add_trainable``; the trainer puts it in its on
 it is clipped, scheduled, averaged over DDP ranks and checkpointed with the rest.
 Heavy work (pseudo labelling, teacher updates) belongs in ``after_step`` so it does not sit
 between the data and the forward pass.
+
+What a hook may read of its trainer is :class:`TrainerView`, and nothing else: the engine's
+``Trainer`` is one, and a hook types against the view, so this module does not import it.
 """
 from __future__ import annotations
 
 import weakref
-from typing import TYPE_CHECKING, Any, Dict, Optional
+from pathlib import Path
+from typing import Any, Dict, Iterable, Mapping, Optional, Protocol
 
 import torch
 from torch import nn
 
-if TYPE_CHECKING:
-    from st3d_plugin.engine.trainer import Trainer
+from st3d_plugin.engine.distributed import DistContext
+
+
+class TrainerView(Protocol):
+    """The part of a trainer that hooks see (``HookBase.trainer``). Read-only, except the two
+    calls: ``add_trainable`` and ``forward_batch``.
+
+    Who reads what: every hook ``epoch`` and ``total_epochs`` (which epoch comes next: pseudo
+    labels, curriculum, source mixing, PreciseBN); ``model`` (pseudo labelling, source mixing,
+    PreciseBN); ``loader`` (PseudoLabelHook's worker check, PreciseBN); ``context`` (the device,
+    rank 0 writes); ``iteration`` and ``last_losses`` in ``after_step`` (this step counted, its
+    logged terms); ``ckpt_dir`` (where this run's checkpoints go, None without); ``optimizer``
+    to observe its param groups (lr), never to step or change it.
+    """
+
+    @property
+    def epoch(self) -> int:
+        """Index of the running epoch (0-based); after the last, the number of epochs done."""
+
+    @property
+    def total_epochs(self) -> int: ...
+
+    @property
+    def iteration(self) -> int:
+        """Optimiser steps taken so far, over all epochs."""
+
+    @property
+    def model(self) -> nn.Module:
+        """The model being trained (not its DDP wrapper)."""
+
+    @property
+    def loader(self) -> Iterable: ...
+
+    @property
+    def context(self) -> DistContext: ...
+
+    @property
+    def ckpt_dir(self) -> Optional[Path]: ...
+
+    @property
+    def last_losses(self) -> Mapping[str, float]:
+        """The last step's logged terms: every loss by name, ``loss`` (their sum), ``grad_norm``
+        when clipping."""
+
+    @property
+    def optimizer(self) -> torch.optim.Optimizer: ...
+
+    def add_trainable(self, module: nn.Module) -> None:
+        """Train a hook's module with the model (see ``HookBase.add_trainable``)."""
+
+    def forward_batch(self, batch: Dict[str, Any]) -> Dict[str, Any]:
+        """The model's forward pass on one loader batch, as a step runs it, without the hooks
+        and the loss."""
 
 
 class HookBase:
     """Do-nothing hook; subclasses override what they need. State goes in the checkpoint."""
 
-    _trainer_ref: Optional["weakref.ReferenceType[Trainer]"] = None
+    _trainer_ref: Optional["weakref.ReferenceType[TrainerView]"] = None
 
-    def bind(self, trainer: "Trainer") -> None:
+    def bind(self, trainer: TrainerView) -> None:
         """Hold the trainer weakly so a hook never keeps a finished trainer alive."""
         self._trainer_ref = weakref.ref(trainer)
 
     @property
-    def trainer(self) -> "Trainer":
+    def trainer(self) -> TrainerView:
         trainer = self._trainer_ref() if self._trainer_ref is not None else None
         if trainer is None:
             raise RuntimeError(f"{type(self).__name__} is not bound to a live trainer")

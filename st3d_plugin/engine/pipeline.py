@@ -18,10 +18,11 @@ from st3d_plugin.data.loader import build_dataloader
 from st3d_plugin.engine.checkpoint import load_model_state
 from st3d_plugin.engine.distributed import DistContext, seed_everything
 from st3d_plugin.engine.evaluation import evaluate
+from st3d_plugin.engine.factory import build_trainer
 from st3d_plugin.engine.hooks import HookBase
-from st3d_plugin.engine.optimization import build_optimizer, build_scheduler
+from st3d_plugin.engine.options import TrainOptions
 from st3d_plugin.engine.run_record import claim_run_dir
-from st3d_plugin.engine.trainer import DEFAULT_CKPT_SAVE_INTERVAL_MINUTES, Trainer, loop_options
+from st3d_plugin.engine.trainer import Trainer
 from st3d_plugin.errors import InputError
 from st3d_plugin.fileio import PathLike, atomic_write_text
 from st3d_plugin.models.build import build_detector
@@ -73,41 +74,32 @@ def resolve_batch_and_epochs(optim_cfg: Mapping[str, Any], context: DistContext,
     return total // context.world_size, epochs
 
 
-def train_detector(cfg: Mapping[str, Any], output_dir: Path, context: DistContext, *,
-                   batch_size: Optional[int] = None, epochs: Optional[int] = None,
-                   workers: int = 2, seed: int = 666, init_ckpt: Optional[PathLike] = None,
-                   max_ckpt_save_num: int = 30, hooks: Sequence[HookBase] = (),
-                   progress: bool = True,
-                   ckpt_save_interval_minutes: float = DEFAULT_CKPT_SAVE_INTERVAL_MINUTES
+def train_detector(cfg: Mapping[str, Any], output_dir: Path,
+                   options: TrainOptions, *, epochs: Optional[int] = None,
+                   init_ckpt: Optional[PathLike] = None, hooks: Sequence[HookBase] = (),
                    ) -> Trainer:
-    """Train, resuming from ``output_dir/ckpt`` when it holds checkpoints. ``batch_size`` is the
-    total over all processes (OpenPCDet's --batch_size); ``init_ckpt`` gives starting weights;
-    ``ckpt_save_interval_minutes`` spaces the mid-epoch ``latest_model.pth`` (0: none)."""
+    """Train, resuming from ``output_dir/ckpt`` when it holds checkpoints. ``epochs`` None:
+    OPTIMIZATION.NUM_EPOCHS; ``init_ckpt`` gives starting weights."""
+    context = options.context
     _check_config(cfg, training=True)
     optim_cfg = cfg["OPTIMIZATION"]
-    per_process, epochs = resolve_batch_and_epochs(optim_cfg, context, batch_size, epochs)
+    per_process, epochs = resolve_batch_and_epochs(optim_cfg, context, options.batch_size,
+                                                   epochs)
     if context.is_main:
         claim_run_dir(output_dir, cfg, {"batch_size": per_process * context.world_size,
-                                        "epochs": epochs, "seed": seed,
+                                        "epochs": epochs, "seed": options.seed,
                                         "init_ckpt": None if init_ckpt is None else str(init_ckpt)},
                       TRAINING_SECTIONS)
-    seed_everything(seed + context.rank)
+    seed_everything(options.seed + context.rank)
     dataset, loader, _ = build_dataloader(cfg["DATA_CONFIG"], cfg["CLASS_NAMES"],
-                                          per_process, training=True,
-                                          workers=workers, dist=context.distributed, seed=seed)
+                                          per_process, training=True, workers=options.workers,
+                                          dist=context.distributed, seed=options.seed)
     model = build_detector(cfg["MODEL"], len(cfg["CLASS_NAMES"]), dataset).to(context.device)
     if init_ckpt is not None:
         load_weights(model, init_ckpt)
-    optimizer = build_optimizer(model, optim_cfg)
-    scheduler = build_scheduler(optimizer, len(loader), epochs, optim_cfg)
+    trainer = build_trainer(model, loader, optim_cfg, epochs, output_dir, options, hooks=hooks)
     LOGGER.info("training %d frames, %d iterations per epoch, %d epochs, %d process(es), "
                 "output %s", len(dataset), len(loader), epochs, context.world_size, output_dir)
-    trainer = Trainer(model, optimizer, scheduler, loader, epochs, ckpt_dir=output_dir / "ckpt",
-                      tensorboard_dir=output_dir / "tensorboard", hooks=hooks,
-                      **loop_options(optim_cfg),
-                      max_ckpt_save_num=max_ckpt_save_num,
-                      ckpt_save_interval_minutes=ckpt_save_interval_minutes, context=context,
-                      progress=progress)
     trainer.train()
     return trainer
 

@@ -14,8 +14,8 @@ After each epoch: a checkpoint ``checkpoint_epoch_N.pth`` (rank 0 only), keeping
 never), OpenPCDet's ``latest_model.pth``, which the epoch's checkpoint then replaces. After the
 last epoch, before its checkpoint, BatchNorm statistics are re-estimated on training batches
 (:mod:`st3d_plugin.engine.precise_bn`; ``precise_bn_batches=0`` turns it off; in configs
-``OPTIMIZATION.PRECISE_BN_BATCHES``, read by :func:`loop_options`), so a short run's final model
-is consistent in eval mode. ``train`` first resumes from the furthest readable checkpoint in
+``OPTIMIZATION.PRECISE_BN_BATCHES``, read by :func:`st3d_plugin.engine.factory.loop_options`),
+so a short run's final model is consistent in eval mode. ``train`` first resumes from the furthest readable checkpoint in
 ``ckpt_dir``; since the checkpoint carries the optimiser, the schedule, hook states, every rank's
 random state and (mid-epoch) the epoch's starting random states and the batches done, a killed
 and resumed run ends with the same weights as an uninterrupted one. On the CPU the process
@@ -40,31 +40,15 @@ from tqdm import tqdm
 from st3d_plugin.engine.checkpoint import (LATEST_NAME, checkpoint_name, prune_checkpoints,
                                            resume_checkpoint, rng_state, save_checkpoint,
                                            set_rng_state)
+from st3d_plugin.engine.device import batch_to_device
 from st3d_plugin.engine.distributed import DistContext, all_gather_objects, barrier
 from st3d_plugin.engine.hooks import HookBase
 from st3d_plugin.engine.optimization import IterationSchedule
+from st3d_plugin.engine.options import DEFAULT_CKPT_SAVE_INTERVAL_MINUTES
 from st3d_plugin.engine.precise_bn import DEFAULT_BATCHES, PreciseBNHook
 from st3d_plugin.errors import InputError, NonFiniteLossError
 
 LOGGER = logging.getLogger(__name__)
-# OpenPCDet's --ckpt_save_time_interval is 300 s: a kill loses at most that much of an epoch
-DEFAULT_CKPT_SAVE_INTERVAL_MINUTES = 5.0
-
-
-def batch_to_device(batch: Dict[str, Any], device: torch.device) -> Dict[str, Any]:
-    """Tensors of the batch dict onto ``device``; other entries (frame ids, records) as they are."""
-    return {key: value.to(device, non_blocking=True) if isinstance(value, torch.Tensor) else value
-            for key, value in batch.items()}
-
-
-def loop_options(optim_cfg: Mapping[str, Any]) -> Dict[str, Any]:
-    """The Trainer's keywords read from a config's OPTIMIZATION block: GRAD_NORM_CLIP and ours,
-    PRECISE_BN_BATCHES (the training batches the final BatchNorm statistics average; 0: off)."""
-    batches = optim_cfg.get("PRECISE_BN_BATCHES", DEFAULT_BATCHES)
-    if isinstance(batches, bool) or not isinstance(batches, int) or batches < 0:
-        raise InputError("OPTIMIZATION.PRECISE_BN_BATCHES should be an integer >= 0 (0: no "
-                         f"re-estimation), not {batches!r}")
-    return {"grad_norm_clip": optim_cfg.get("GRAD_NORM_CLIP"), "precise_bn_batches": batches}
 
 
 def hook_key(index: int, hook: HookBase) -> str:
@@ -110,7 +94,9 @@ class _EpochPosition(NamedTuple):
 
 
 class Trainer:
-    """Runs ``total_epochs`` over ``loader``; construct, then call ``train()``."""
+    """Runs ``total_epochs`` over ``loader``; construct (from a config:
+    :func:`st3d_plugin.engine.factory.build_trainer`), then call ``train()``. Its hooks see it
+    as a :class:`~st3d_plugin.engine.hooks.TrainerView`."""
 
     def __init__(self, model: torch.nn.Module, optimizer: torch.optim.Optimizer,
                  scheduler: IterationSchedule, loader: Iterable, total_epochs: int, *,

@@ -13,8 +13,9 @@ CI checks them against stand-ins; :mod:`st3d_plugin.integrations.pcdet_entry` im
   (``forward(batch) -> batch`` with ``spatial_features_2d``, ``batch_box_preds``,
   ``batch_cls_preds``; ``losses(batch)``; ``post_process(batch)``), so the engine's Trainer and
   the MimicHook drive it unchanged.
-- :func:`run_pcdet_stages`: the progressive chain (Algorithm 1) with those two, the Trainer and
-  the MimicHook; every checkpoint it writes is in pcdet's format (``model_state``).
+- :func:`export_pcdet_checkpoint` and :func:`copy_detector`: our checkpoints as pcdet reads
+  them, and ST3D's model copied without its dataset. The stages that train with these pieces
+  are :mod:`st3d_plugin.integrations.pcdet_stages`.
 
 Why reseeding and not a replayed record (as :mod:`st3d_plugin.data.paired` does for our data):
 pcdet's augmentor is a black box of the user's checkout that draws from ``np.random``'s global
@@ -38,29 +39,20 @@ NMS, 9000 -> 512 at 0.8) are drawn from the same candidates in both modes.
 from __future__ import annotations
 
 import copy
-import json
 import logging
-from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence
+from typing import Any, Dict, List, Mapping, Optional, Sequence
 
 import numpy as np
 import torch
 from torch import nn
-from torch.utils.data import DataLoader, Dataset, DistributedSampler, RandomSampler
+from torch.utils.data import Dataset
 
 from st3d_plugin.beams.downsample import frame_seed, select_points
-from st3d_plugin.beams.labelling import METHOD_ALIASES, METHODS, label_beams, ring_beams
+from st3d_plugin.beams.label_source import DEFAULT_BEAM_LABELS, RING_OR_DEFAULT, BeamLabelSource
 from st3d_plugin.beams.plan import Stage
-from st3d_plugin.distill.mimic import MimicHook
-from st3d_plugin.distill.progressive import picked_checkpoint, stage_dir_name
 from st3d_plugin.engine.checkpoint import load_checkpoint, load_model_state, save_checkpoint
-from st3d_plugin.engine.distributed import DistContext
-from st3d_plugin.engine.optimization import build_optimizer, build_scheduler
-from st3d_plugin.engine.pipeline import load_weights
-from st3d_plugin.engine.trainer import Trainer, loop_options
 from st3d_plugin.errors import InputError
-from st3d_plugin.fileio import atomic_write_text
 from st3d_plugin.ops.box_np import points_in_boxes_np
 
 LOGGER = logging.getLogger(__name__)
@@ -68,41 +60,19 @@ LOGGER = logging.getLogger(__name__)
 HOST_KEYS = ("frame_id", "metadata", "calib", "image_shape")
 PER_BOX_KEYS = ("gt_boxes", "gt_scores")  # what prepare_data returns one row per box of
 DENSE_KEYS = ("batch_box_preds", "batch_cls_preds", "cls_preds_normalized")
-SUMMARY_NAME = "summary.json"  # a finished stage's record, beside its ckpt/
-COLUMN_KINDS = ("ring", "row")  # ring: 0 = lowest laser (nuScenes); row: 0 = top (Waymo range image)
+BEAM_LABELS_KEY = "LIDAR_DISTILL.BEAM_LABELS"
 
 
-@dataclass(frozen=True)
-class BeamLabelSource:
-    """Where a frame's beam labels come from: a column of the points (``ring``: laser index, 0 =
-    lowest; ``row``: range-image row, 0 = top beam) or one of our labelling methods."""
-
-    method: str
-    column: Optional[int] = None
-
-    @classmethod
-    def parse(cls, spec: str) -> "BeamLabelSource":
-        """``ring:4`` / ``row:5`` (a column index) or a method name (``default``, ``kmeans``...)."""
-        kind, sep, index = spec.partition(":")
-        if sep:
-            if kind not in COLUMN_KINDS or not index.isdigit():
-                raise InputError(f"BEAM_LABELS={spec!r} should be 'ring:K' or 'row:K' (K the "
-                                 f"column index of the points) or a labelling method")
-            return cls(kind, int(index))
-        known = sorted((set(METHODS) | set(METHOD_ALIASES)) - {"ring"})
-        if spec not in known:
-            raise InputError(f"BEAM_LABELS={spec!r} is unknown; known: ring:K, row:K, {known}")
-        return cls(spec)
-
-    def labels(self, points: np.ndarray, num_beams: int, seed: int, source: str) -> np.ndarray:
-        """Beam label per point (0 = lowest beam)."""
-        if self.column is None:
-            return label_beams(points, num_beams, self.method, seed=seed, source=source)
-        if self.column >= points.shape[1]:
-            raise InputError(f"{source}: BEAM_LABELS={self.method}:{self.column} but the points "
-                             f"have {points.shape[1]} columns")
-        labels = ring_beams(points[:, self.column], num_beams, len(points), source)
-        return num_beams - 1 - labels if self.method == "row" else labels
+def pcdet_beam_labels(text: Any) -> BeamLabelSource:
+    """``LIDAR_DISTILL.BEAM_LABELS`` for pcdet data, which carries no ring channel beside the
+    columns of its points: ``ring`` alone (the channel, strict) is refused before any training."""
+    source = BeamLabelSource.parse(text, BEAM_LABELS_KEY)
+    if source.strict_ring:
+        raise InputError(f"{BEAM_LABELS_KEY}={text!r} reads the data's ring channel, and pcdet "
+                         "samples carry none beside the columns of their points: use 'ring:K' "
+                         f"(the ring in column K), or {RING_OR_DEFAULT!r} / 'default' (the "
+                         "default labeller)")
+    return source
 
 
 class PairedPcdetDataset(Dataset):
@@ -120,7 +90,7 @@ class PairedPcdetDataset(Dataset):
     ``get_fov_flag``, to both scans after thinning.
     """
 
-    def __init__(self, dataset: Any, stage: Stage, beam_label_source: str = "default", *,
+    def __init__(self, dataset: Any, stage: Stage, beam_label_source: str = DEFAULT_BEAM_LABELS, *,
                  teacher_stage: Optional[Stage] = None, seed: int = 0) -> None:
         if teacher_stage is not None and teacher_stage.beams < stage.beams:
             raise InputError(f"teacher stage {teacher_stage.name} has fewer beams than the "
@@ -128,7 +98,7 @@ class PairedPcdetDataset(Dataset):
         self.dataset = dataset
         self.stage = stage
         self.teacher_stage = teacher_stage
-        self.beam_source = BeamLabelSource.parse(beam_label_source)
+        self.beam_source = pcdet_beam_labels(beam_label_source)
         self.seed = int(seed)
 
     def __len__(self) -> int:
@@ -174,7 +144,8 @@ class PairedPcdetDataset(Dataset):
         frame_id = str(data_dict["frame_id"])
         points = data_dict["points"]
         labels = self.beam_source.labels(points, self.stage.source_beams,
-                                         frame_seed(frame_id, self.seed), f"frame {frame_id}")
+                                         seed=frame_seed(frame_id, self.seed),
+                                         source=f"frame {frame_id}")
         teacher_in, student_in = dict(data_dict), dict(data_dict)
         student_in["points"] = self._thin(points, labels, self.stage, frame_id)
         if self.teacher_stage is not None:
@@ -332,147 +303,9 @@ def export_pcdet_checkpoint(ckpt: Path, path: Path) -> Path:
     return path
 
 
-@dataclass(frozen=True)
-class PcdetStageSettings:
-    """What every stage of :func:`run_pcdet_stages` shares."""
-
-    optim_cfg: Mapping[str, Any]  # ST3D's OPTIMIZATION (OPTIMIZER, LR, ..., GRAD_NORM_CLIP)
-    distill_cfg: Mapping[str, Any]  # the DISTILL section (st3d_plugin.distill)
-    beam_label_source: str = "default"
-    init_student_from_teacher: bool = True
-    batch_size: int = 2  # per process
-    workers: int = 4
-    seed: int = 666
-    context: DistContext = DistContext(0, 1, torch.device("cpu"))
-    progress: bool = True
-
-
-def _loader(dataset: Dataset, collate: Callable, settings: PcdetStageSettings) -> DataLoader:
-    """Shuffled, seeded; every worker reseeds ``np.random`` (pcdet's augmentor draws from it)."""
-    if settings.context.distributed:
-        sampler = DistributedSampler(dataset, num_replicas=settings.context.world_size,
-                                     rank=settings.context.rank, shuffle=True, seed=settings.seed)
-    else:
-        sampler = RandomSampler(dataset, generator=torch.Generator().manual_seed(settings.seed))
-    return DataLoader(dataset, batch_size=settings.batch_size, sampler=sampler,
-                      num_workers=settings.workers, collate_fn=collate,
-                      worker_init_fn=_seed_worker, drop_last=False)
-
-
-def _seed_worker(worker_id: int) -> None:
-    np.random.seed(torch.initial_seed() % 2 ** 32)
-
-
 def copy_detector(detector: nn.Module) -> nn.Module:
     """A deep copy of a pcdet detector that shares its ``dataset`` (pcdet detectors keep the
     whole source set as an attribute; copying it per teacher and student would triple it)."""
     dataset = getattr(detector, "dataset", None)
     memo = {} if dataset is None else {id(dataset): dataset}
     return copy.deepcopy(detector, memo)
-
-
-@dataclass(frozen=True)
-class StageSummary:
-    """What one finished stage of :func:`run_pcdet_stages` did (its ``summary.json``)."""
-
-    index: int  # 0: the teacher trained on the full scan
-    stage: str  # the stage's mode (32, 16*, ...), "source" for stage 0
-    epochs: int
-    frames: int
-    teacher: Optional[str]  # the checkpoint that taught it
-    checkpoint: str
-    losses: Dict[str, float] = field(default_factory=dict)  # mean terms of its last epoch
-
-    def write(self, stage_dir: Path) -> None:
-        atomic_write_text(stage_dir / SUMMARY_NAME, json.dumps(asdict(self), indent=1) + "\n")
-
-    @classmethod
-    def read(cls, stage_dir: Path) -> Optional["StageSummary"]:
-        """The stage's record, or None for a stage finished before records were kept."""
-        path = stage_dir / SUMMARY_NAME
-        try:
-            return cls(**json.loads(path.read_text()))
-        except (OSError, ValueError, TypeError):
-            return None
-
-
-def _train(detector: nn.Module, dataset: Dataset, collate: Callable, epochs: int,
-           stage_dir: Path, hooks: Sequence[MimicHook], settings: PcdetStageSettings
-           ) -> Trainer:
-    model = PcdetDetectorAdapter(detector)
-    loader = _loader(dataset, collate, settings)
-    optimizer = build_optimizer(model, settings.optim_cfg)
-    scheduler = build_scheduler(optimizer, len(loader), epochs, settings.optim_cfg)
-    trainer = Trainer(model, optimizer, scheduler, loader, epochs, ckpt_dir=stage_dir / "ckpt",
-                      tensorboard_dir=stage_dir / "tensorboard", hooks=hooks,
-                      **loop_options(settings.optim_cfg),
-                      context=settings.context, progress=settings.progress)
-    trainer.train()
-    return trainer
-
-
-def _finished(stage_dir: Path, summary: StageSummary, trainer: Trainer,
-              settings: PcdetStageSettings) -> StageSummary:
-    """The stage's summary with its last epoch's mean losses, written by the main process."""
-    done = StageSummary(**{**asdict(summary), "losses": dict(trainer.epoch_means)})
-    if settings.context.is_main:
-        done.write(stage_dir)
-    return done
-
-
-def run_pcdet_stages(detector: nn.Module, dataset: Any, stages: Sequence[Stage],
-                     epochs: Sequence[int], run_dir: Path, settings: PcdetStageSettings, *,
-                     teacher_ckpt: Optional[Path] = None,
-                     log: Callable[[str], None] = LOGGER.info) -> List[StageSummary]:
-    """Algorithm 1 on a pcdet detector and dataset; returns one summary per stage run or found
-    finished (the last one's ``checkpoint`` is the final student).
-
-    ``detector`` is the model ST3D built (copied, never trained in place); ``epochs`` lists the
-    teacher's epochs, then each stage's. With ``teacher_ckpt`` (a pcdet checkpoint of the full
-    scan) stage 0 is skipped. A rerun resumes: finished stages are kept, an interrupted one
-    continues from its newest checkpoint (the Trainer's resume). ``log`` gets one line per
-    finished stage with its mean losses (ST3D's logger, so its log file records ``loss_mimic``).
-    """
-    if len(epochs) != len(stages) + 1:
-        raise InputError(f"epochs={list(epochs)} should list {len(stages) + 1} counts: the "
-                         "teacher's, then one per stage")
-    device = settings.context.device
-    summaries: List[StageSummary] = []
-    if teacher_ckpt is None:
-        stage_dir = run_dir / stage_dir_name(0, None)
-        teacher_ckpt = picked_checkpoint(stage_dir, epochs[0], None)
-        summary = StageSummary(0, "source", epochs[0], len(dataset), None, str(teacher_ckpt))
-        if not teacher_ckpt.is_file():
-            trainer = _train(copy_detector(detector).to(device), dataset, dataset.collate_batch,
-                             epochs[0], stage_dir, (), settings)
-            summary = _finished(stage_dir, summary, trainer, settings)
-        summaries.append(StageSummary.read(stage_dir) or summary)
-    previous: Optional[Stage] = None
-    for index, stage in enumerate(stages, start=1):
-        stage_dir = run_dir / stage_dir_name(index, stage)
-        ckpt = picked_checkpoint(stage_dir, epochs[index], None)
-        summary = StageSummary(index, stage.name, epochs[index], len(dataset), str(teacher_ckpt),
-                               str(ckpt))
-        if not ckpt.is_file():
-            teacher = PcdetDetectorAdapter(copy_detector(detector).to(device))
-            load_weights(teacher, teacher_ckpt)
-            student = copy_detector(detector).to(device)
-            if settings.init_student_from_teacher:
-                load_weights(student, teacher_ckpt)
-            paired = PairedPcdetDataset(dataset, stage, settings.beam_label_source,
-                                        teacher_stage=previous, seed=settings.seed)
-            hook = MimicHook(teacher, settings.distill_cfg,
-                             point_cloud_range=[float(v) for v in dataset.point_cloud_range],
-                             voxel_size=[float(v) for v in dataset.voxel_size])
-            log(f"st3d_plugin lidar_distill stage {index} ({stage.name}): {len(paired)} frames, "
-                f"{epochs[index]} epochs, teacher {teacher_ckpt}")
-            trainer = _train(student, paired, paired.collate_batch, epochs[index], stage_dir,
-                             (hook,), settings)
-            summary = _finished(stage_dir, summary, trainer, settings)
-        summary = StageSummary.read(stage_dir) or summary
-        losses = ", ".join(f"{name}={value:.4f}" for name, value in summary.losses.items())
-        log(f"st3d_plugin lidar_distill stage {index} ({stage.name}) done: {ckpt}; last epoch's "
-            f"mean {losses or 'losses not recorded'}")
-        summaries.append(summary)
-        teacher_ckpt, previous = ckpt, stage
-    return summaries

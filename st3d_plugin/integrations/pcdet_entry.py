@@ -3,7 +3,7 @@
 :func:`pretrain` runs inside ST3D's ``main()`` after the model is built, before ST3D loads
 ``--pretrained_model``. For ``lidar_distill`` it finds the ``configs/pcdet/`` file of the run,
 plans the stages (Eq. 2 and Algorithm 1, or the file's STAGES) and trains them with
-:func:`st3d_plugin.integrations.pcdet_adapter.run_pcdet_stages` on ST3D's own model and source
+:func:`st3d_plugin.integrations.pcdet_stages.run_pcdet_stages` on ST3D's own model and source
 dataset. It saves the last student as ``output_dir/lidar_distill/final.pth`` in pcdet's format
 and returns that path when ST3D should self-train from it (``cfg.SELF_TRAIN``), else None.
 """
@@ -21,9 +21,11 @@ from st3d_plugin.config import CONFIG_ROOT, KeyTable, load_config, resolve_keys
 from st3d_plugin.distill.mimic import resolve_distill_config
 from st3d_plugin.distill.progressive import LD_KEYS, plan_from_config, stage_epochs
 from st3d_plugin.engine.distributed import DistContext, barrier
+from st3d_plugin.engine.options import TrainOptions
+from st3d_plugin.engine.pipeline import TRAINING_SECTIONS
 from st3d_plugin.errors import InputError
-from st3d_plugin.integrations.pcdet_adapter import (BeamLabelSource, PcdetStageSettings,
-                                                    export_pcdet_checkpoint, run_pcdet_stages)
+from st3d_plugin.integrations.pcdet_adapter import export_pcdet_checkpoint, pcdet_beam_labels
+from st3d_plugin.integrations.pcdet_stages import PcdetStageSettings, run_pcdet_stages
 from st3d_plugin.integrations.st3d_patch import PCDET_METHODS
 
 METHOD = "lidar_distill"
@@ -33,17 +35,21 @@ FINAL_NAME = "final.pth"
 # the LIDAR_DISTILL keys of configs/pcdet/ (docs/st3d_integration.md, "The configs")
 PCDET_LD_KEYS: KeyTable = {
     **{key: LD_KEYS[key] for key in ("SOURCE_PROFILE", "TARGET_PROFILE", "STAGES",
-                                     "STAGE_EPOCHS", "INIT_STUDENT_FROM_TEACHER", "DISTILL")},
+                                     "STAGE_EPOCHS", "INIT_STUDENT_FROM_TEACHER", "DISTILL",
+                                     "BEAM_LABELS")},
     "TEACHER_CHECKPOINT": ("last", lambda v: v == "last",
                            "'last' (the adapter does not evaluate stages on the target, so it "
                            "cannot pick the 'best' one)"),
-    "EVAL_ON": ("target", lambda v: v in ("target", "source_thinned"),
-                "'target' or 'source_thinned'"),
     "PCDET_SET": ([], lambda v: isinstance(v, (list, tuple)) and len(v) % 2 == 0,
                   "a list of KEY VALUE pairs"),
-    "BEAM_LABELS": ("default", lambda v: isinstance(v, str),
-                    "ring:K, row:K (a column of the points) or a labelling method"),
 }
+# the adapter evaluates no stage: what a model is evaluated on is the config given to test.py
+EVAL_ON_REMOVED = (
+    "LIDAR_DISTILL.EVAL_ON was removed: it was accepted and did nothing, as the adapter "
+    "evaluates no stage. A model is evaluated on the DATA_CONFIG_TAR of the --cfg_file given to "
+    "ST3D's test.py: for 'target' the ST3D config itself, for 'source_thinned' the "
+    "cfgs/kitti-ld_models/<detector>_st3d_<mode>.yaml that 'st3d-ld patch --kitti-configs' writes "
+    "(KITTI val thinned to the mode). Delete the key (docs/st3d_integration.md)")
 
 
 def require_pcdet() -> Any:
@@ -94,12 +100,14 @@ def resolve_pcdet_ld(block: Optional[Mapping]) -> EasyDict:
     """LIDAR_DISTILL of a configs/pcdet/ file, checked, with defaults and TARGET_MODE None."""
     if not isinstance(block, Mapping):
         raise InputError("the --pretrain config lacks its LIDAR_DISTILL section")
+    if "EVAL_ON" in block:
+        raise InputError(EVAL_ON_REMOVED)
     ld = resolve_keys(block, PCDET_LD_KEYS, "LIDAR_DISTILL")
     if (ld.TARGET_PROFILE is None) == (ld.STAGES is None):
         raise InputError("LIDAR_DISTILL should set exactly one of TARGET_PROFILE and STAGES")
     ld.TARGET_MODE = None
     ld.DISTILL = resolve_distill_config(ld.DISTILL)
-    BeamLabelSource.parse(ld.BEAM_LABELS)
+    pcdet_beam_labels(ld.BEAM_LABELS)
     return ld
 
 
@@ -139,11 +147,14 @@ def run_lidar_distill(*, args: Any, cfg: Any, model: torch.nn.Module, source_set
     optim_cfg = stage_cfg["OPTIMIZATION"]
     epochs = stage_epochs(ld, len(stages), optim_cfg["NUM_EPOCHS"])
     context = _context(args, model)
+    # ST3D's train.py has divided --batch_size by the processes: ours is their total
+    per_process = args.batch_size or optim_cfg["BATCH_SIZE_PER_GPU"]
+    read = {key: stage_cfg[key] for key in TRAINING_SECTIONS if key in stage_cfg}
     settings = PcdetStageSettings(
-        optim_cfg=optim_cfg, distill_cfg=ld.DISTILL, beam_label_source=ld.BEAM_LABELS,
-        init_student_from_teacher=ld.INIT_STUDENT_FROM_TEACHER,
-        batch_size=args.batch_size or optim_cfg["BATCH_SIZE_PER_GPU"], workers=args.workers,
-        context=context, progress=context.is_main)
+        config={**read, "LIDAR_DISTILL": ld_cfg["LIDAR_DISTILL"]}, distill_cfg=ld.DISTILL,
+        beam_label_source=ld.BEAM_LABELS, init_student_from_teacher=ld.INIT_STUDENT_FROM_TEACHER,
+        options=TrainOptions(context, batch_size=per_process * context.world_size,
+                             workers=args.workers, progress=context.is_main))
     teacher = None if args.pretrained_model is None else Path(args.pretrained_model)
     logger.info("st3d_plugin %s (%s): %d-beam source -> %s, epochs %s, teacher %s", METHOD,
                 path, source_beams, " -> ".join(st.name for st in stages), epochs,

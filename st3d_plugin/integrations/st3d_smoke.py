@@ -257,7 +257,7 @@ def _newest(folder: Path, pattern: str) -> Path:
 
 
 def _stages(run_dir: Path) -> List[Dict[str, Any]]:
-    from st3d_plugin.integrations.pcdet_adapter import SUMMARY_NAME  # torch: only when read
+    from st3d_plugin.integrations.pcdet_stages import SUMMARY_NAME  # torch: only when read
 
     stages = []
     for path in sorted((run_dir / "lidar_distill").glob(f"stage_*/{SUMMARY_NAME}")):

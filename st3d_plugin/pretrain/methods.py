@@ -20,11 +20,8 @@ def _single_stage(job: PretrainJob, method: str) -> None:
 
 
 def _train_source(job: PretrainJob, cfg: Mapping[str, Any]) -> PretrainResult:
-    trainer = train_detector(cfg, job.output_dir, job.context, batch_size=job.batch_size,
-                             epochs=job.epochs, workers=job.workers, seed=job.seed,
-                             init_ckpt=job.init_ckpt, max_ckpt_save_num=job.max_ckpt_save_num,
-                             progress=job.progress,
-                             ckpt_save_interval_minutes=job.ckpt_save_interval_minutes)
+    trainer = train_detector(cfg, job.output_dir, job.options, epochs=job.epochs,
+                             init_ckpt=job.init_ckpt)
     ckpt_dir = job.output_dir / "ckpt"
     return PretrainResult(ckpt_dir / checkpoint_name(trainer.epoch),
                           f"trained {trainer.epoch} epochs ({trainer.iteration} iterations); "
@@ -72,10 +69,7 @@ def lidar_distill(job: PretrainJob) -> PretrainResult:
     if job.epochs is not None and "LIDAR_DISTILL" in cfg:
         cfg = copy.deepcopy(cfg)
         cfg["LIDAR_DISTILL"]["STAGE_EPOCHS"] = job.epochs
-    result = run_progressive(cfg, job.output_dir, RunOptions(
-        job.context, batch_size=job.batch_size, workers=job.workers, seed=job.seed,
-        stage_ckpt=job.stage_ckpt, max_ckpt_save_num=job.max_ckpt_save_num,
-        progress=job.progress, ckpt_save_interval_minutes=job.ckpt_save_interval_minutes))
+    result = run_progressive(cfg, job.output_dir, RunOptions.of(job.options, job.stage_ckpt))
     return PretrainResult(result.final_checkpoint,
                           f"LiDAR Distillation done; final student {result.final_checkpoint}; "
                           f"summary in {job.output_dir / 'summary.txt'}")

@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING, Any, Callable, Dict, List, Mapping, Optional
 from st3d_plugin.errors import InputError
 
 if TYPE_CHECKING:
-    from st3d_plugin.engine.distributed import DistContext
+    from st3d_plugin.engine.options import TrainOptions
 
 NAME_PATTERN = re.compile(r"^[A-Za-z_][A-Za-z0-9_\-]*$")
 
@@ -34,16 +34,10 @@ class PretrainJob:
 
     cfg: Mapping[str, Any]
     output_dir: Path
-    context: "DistContext"
-    batch_size: Optional[int] = None  # total over processes; None: BATCH_SIZE_PER_GPU each
+    options: "TrainOptions"  # process context, batch size, workers, seed, checkpoints, progress
     epochs: Optional[int] = None  # None: the config's
-    workers: int = 2
-    seed: int = 666
     init_ckpt: Optional[str] = None
-    max_ckpt_save_num: int = 30
     stage_ckpt: Optional[int] = None  # multi-stage methods: the epoch each stage hands on
-    ckpt_save_interval_minutes: float = 5.0  # mid-epoch latest_model.pth (0: none)
-    progress: bool = True
 
 
 @dataclass(frozen=True)

@@ -16,10 +16,10 @@ import torch
 from torch.utils.data import DataLoader
 
 from st3d_plugin.data.kitti_dataset import KittiDataset
+from st3d_plugin.engine.device import batch_to_device
 from st3d_plugin.engine.distributed import barrier
 from st3d_plugin.engine.evaluation import predict
 from st3d_plugin.engine.hooks import HookBase
-from st3d_plugin.engine.trainer import batch_to_device
 from st3d_plugin.errors import InputError
 from st3d_plugin.selftrain.curriculum import updates_before
 from st3d_plugin.selftrain.memory_ensemble import memory_ensemble

@@ -20,15 +20,16 @@ from typing import Any, Dict, Mapping, Optional
 
 from easydict import EasyDict
 
+from st3d_plugin.checks import is_bool, is_int, is_list, is_number
 from st3d_plugin.config import REQUIRED, resolve_keys
 from st3d_plugin.data.loader import build_dataloader
 from st3d_plugin.engine.checkpoint import checkpoint_name
 from st3d_plugin.engine.distributed import DistContext, barrier, seed_everything
 from st3d_plugin.engine.evaluation import evaluate
-from st3d_plugin.engine.optimization import build_optimizer, build_scheduler
+from st3d_plugin.engine.factory import build_trainer
+from st3d_plugin.engine.options import TrainOptions
 from st3d_plugin.engine.pipeline import TRAINING_SECTIONS, load_weights, resolve_batch_and_epochs
 from st3d_plugin.engine.run_record import claim_run_dir
-from st3d_plugin.engine.trainer import DEFAULT_CKPT_SAVE_INTERVAL_MINUTES, Trainer, loop_options
 from st3d_plugin.errors import InputError
 from st3d_plugin.fileio import PathLike, atomic_write_text
 from st3d_plugin.models.build import build_detector
@@ -43,24 +44,12 @@ LOGGER = logging.getLogger(__name__)
 SELF_TRAIN_SECTIONS = TRAINING_SECTIONS + ("DATA_CONFIG_TAR", "SELF_TRAIN")
 
 
-def _number(v: Any, low: float = 0.0) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and v >= low
-
-
-def _int(v: Any, low: int) -> bool:
-    return isinstance(v, int) and not isinstance(v, bool) and v >= low
-
-
 def _scores(v: Any) -> bool:
-    return isinstance(v, (list, tuple)) and len(v) > 0 and all(_number(x) and x <= 1 for x in v)
+    return is_list(v) and len(v) > 0 and all(is_number(x, 0, 1) for x in v)
 
 
 def _epochs(v: Any) -> bool:
-    return isinstance(v, (list, tuple)) and all(_int(x, 0) for x in v)
-
-
-def _bool(v: Any) -> bool:
-    return isinstance(v, bool)
+    return is_list(v) and all(is_int(x, 0) for x in v)
 
 
 # key: (default, check, what the check wants) or a nested table; the one place the keys live
@@ -68,49 +57,49 @@ SELF_TRAIN_KEYS: Dict[str, Any] = {
     "SCORE_THRESH": (REQUIRED, _scores, "a list of scores in [0, 1], one per class or one"),
     "NEG_THRESH": ([0.0], _scores, "a list of scores in [0, 1], one per class or one"),
     "UPDATE_PSEUDO_LABEL": (REQUIRED, _epochs, "a list of epochs >= 0"),
-    "UPDATE_PSEUDO_LABEL_INTERVAL": (REQUIRED, lambda v: _int(v, 1), "an int >= 1"),
+    "UPDATE_PSEUDO_LABEL_INTERVAL": (REQUIRED, lambda v: is_int(v, 1), "an int >= 1"),
     "INIT_PS": (None, lambda v: v is None or isinstance(v, str), "a .npz bank path or None"),
     "SRC": {
-        "USE_DATA": (False, _bool, "a bool"),
-        "USE_GRAD": (False, _bool, "a bool"),
-        "LOSS_WEIGHT": (1.0, _number, "a number >= 0"),
+        "USE_DATA": (False, is_bool, "a bool"),
+        "USE_GRAD": (False, is_bool, "a bool"),
+        "LOSS_WEIGHT": (1.0, lambda v: is_number(v, 0), "a number >= 0"),
     },
     "TAR": {
         "USE_DATA": (True, lambda v: v is True, "True (self-training trains on the target)"),
-        "LOSS_WEIGHT": (1.0, _number, "a number >= 0"),
+        "LOSS_WEIGHT": (1.0, lambda v: is_number(v, 0), "a number >= 0"),
     },
     "PROG_AUG": {
-        "ENABLED": (False, _bool, "a bool"),
+        "ENABLED": (False, is_bool, "a bool"),
         "UPDATE_AUG": ([], _epochs, "a list of epochs >= 0"),
-        "SCALE": (1.0, lambda v: _number(v) and v > 0, "a number > 0"),
+        "SCALE": (1.0, lambda v: is_number(v) and v > 0, "a number > 0"),
     },
     "MEMORY_ENSEMBLE": {
-        "ENABLED": (False, _bool, "a bool"),
+        "ENABLED": (False, is_bool, "a bool"),
         "NAME": ("consistency_ensemble", lambda v: v in ENSEMBLES, f"one of {sorted(ENSEMBLES)}"),
-        "IOU_THRESH": (0.1, lambda v: _number(v) and v <= 1, "in [0, 1]"),
+        "IOU_THRESH": (0.1, lambda v: is_number(v, 0, 1), "in [0, 1]"),
         "NMS_CONFIG": {
             "NMS_TYPE": ("nms_gpu", lambda v: v in ("nms_gpu", "nms_cpu"),
                          "nms_gpu or nms_cpu (both are our rotated NMS)"),
             "MULTI_CLASSES_NMS": (False, lambda v: v is False,
                                   "False (the ensemble already works per class)"),
-            "NMS_PRE_MAXSIZE": (512, lambda v: _int(v, 1), "an int >= 1"),
-            "NMS_POST_MAXSIZE": (100, lambda v: _int(v, 1), "an int >= 1"),
-            "NMS_THRESH": (0.1, lambda v: _number(v) and v <= 1, "in [0, 1]"),
+            "NMS_PRE_MAXSIZE": (512, lambda v: is_int(v, 1), "an int >= 1"),
+            "NMS_POST_MAXSIZE": (100, lambda v: is_int(v, 1), "an int >= 1"),
+            "NMS_THRESH": (0.1, lambda v: is_number(v, 0, 1), "in [0, 1]"),
         },
         "MEMORY_VOTING": {
-            "ENABLED": (False, _bool, "a bool"),
-            "IGNORE_THRESH": (2, lambda v: _int(v, 1), "an int >= 1"),
-            "RM_THRESH": (3, lambda v: _int(v, 1), "an int >= 1"),
+            "ENABLED": (False, is_bool, "a bool"),
+            "IGNORE_THRESH": (2, lambda v: is_int(v, 1), "an int >= 1"),
+            "RM_THRESH": (3, lambda v: is_int(v, 1), "an int >= 1"),
         },
     },
     "OPTIMIZATION": ({}, lambda v: isinstance(v, Mapping), "a mapping of OPTIMIZATION keys"),
     # bands read off the labelling model's precision on the labelled source val split
     # (selftrain/calibration.py); when enabled they replace SCORE_THRESH / NEG_THRESH
     "CALIBRATE_BANDS": {
-        "ENABLED": (False, _bool, "a bool"),
-        "POSITIVE_PRECISION": (0.8, lambda v: _number(v) and 0 < v <= 1, "in (0, 1]"),
-        "NEGATIVE_PRECISION": (0.4, lambda v: _number(v) and 0 < v <= 1, "in (0, 1]"),
-        "MATCH_IOU": (0.5, lambda v: _number(v) and 0 < v <= 1, "in (0, 1]"),
+        "ENABLED": (False, is_bool, "a bool"),
+        "POSITIVE_PRECISION": (0.8, lambda v: is_number(v) and 0 < v <= 1, "in (0, 1]"),
+        "NEGATIVE_PRECISION": (0.4, lambda v: is_number(v) and 0 < v <= 1, "in (0, 1]"),
+        "MATCH_IOU": (0.5, lambda v: is_number(v) and 0 < v <= 1, "in (0, 1]"),
     },
 }
 
@@ -184,19 +173,19 @@ class SelfTrainResult:
 
 
 def self_train(cfg: Mapping[str, Any], pretrained_ckpt: Optional[PathLike], output_dir: Path,
-               context: DistContext, *, batch_size: Optional[int] = None,
-               epochs: Optional[int] = None, workers: int = 2, seed: int = 666,
-               max_ckpt_save_num: int = 30, evaluate_after: bool = True,
-               progress: bool = True,
-               ckpt_save_interval_minutes: float = DEFAULT_CKPT_SAVE_INTERVAL_MINUTES
-               ) -> SelfTrainResult:
-    """Self-train ``cfg["MODEL"]`` from ``pretrained_ckpt`` on ``DATA_CONFIG_TAR``; resumes."""
+               options: TrainOptions, *, epochs: Optional[int] = None,
+               evaluate_after: bool = True) -> SelfTrainResult:
+    """Self-train ``cfg["MODEL"]`` from ``pretrained_ckpt`` on ``DATA_CONFIG_TAR``; resumes.
+    ``epochs`` None: the self-training's NUM_EPOCHS."""
+    context, workers, seed, progress = (options.context, options.workers, options.seed,
+                                        options.progress)
     for key in ("CLASS_NAMES", "MODEL", "OPTIMIZATION", "DATA_CONFIG_TAR", "SELF_TRAIN"):
         if key not in cfg:
             raise InputError(f"self-training needs the top-level config key {key}")
     st = resolve_self_train_config(cfg["SELF_TRAIN"])
     optim_cfg = EasyDict({**cfg["OPTIMIZATION"], **st.OPTIMIZATION})
-    per_process, epochs = resolve_batch_and_epochs(optim_cfg, context, batch_size, epochs)
+    per_process, epochs = resolve_batch_and_epochs(optim_cfg, context, options.batch_size,
+                                                   epochs)
     output_dir = Path(output_dir)
     if context.is_main:
         claim_run_dir(output_dir, cfg, {
@@ -231,18 +220,12 @@ def self_train(cfg: Mapping[str, Any], pretrained_ckpt: Optional[PathLike], outp
                                                training=True, workers=workers,
                                                dist=context.distributed, seed=seed)
         hooks.append(SourceMixHook(source_loader, st.SRC.LOSS_WEIGHT, st.SRC.USE_GRAD, seed))
-    optimizer = build_optimizer(model, optim_cfg)
-    scheduler = build_scheduler(optimizer, len(target.train), epochs, optim_cfg)
+    trainer = build_trainer(model, target.train, optim_cfg, epochs, output_dir, options,
+                            hooks=hooks, model_loss_weight=st.TAR.LOSS_WEIGHT)
     LOGGER.info("self-training from %s: %d target frames, %d iterations per epoch, %d epochs, "
                 "pseudo labels at epochs %s, output %s", pretrained_ckpt,
                 len(target.train.dataset), len(target.train), epochs, hooks[0].update_epochs,
                 output_dir)
-    trainer = Trainer(model, optimizer, scheduler, target.train, epochs,
-                      ckpt_dir=output_dir / "ckpt", tensorboard_dir=output_dir / "tensorboard",
-                      hooks=hooks, **loop_options(optim_cfg),
-                      max_ckpt_save_num=max_ckpt_save_num, context=context, progress=progress,
-                      model_loss_weight=st.TAR.LOSS_WEIGHT,
-                      ckpt_save_interval_minutes=ckpt_save_interval_minutes)
     trainer.train()
     ckpt = output_dir / "ckpt" / checkpoint_name(epochs)
     results = None

@@ -7,7 +7,8 @@ bank is handed to ``KittiDataset.set_label_source``, so pseudo boxes replace ``g
 assigner gives them no loss). ``DATA_CONFIG_TAR`` is an ordinary dataset config (ST3D's key);
 our one addition, ``PSEUDO_BEAMS: {SOURCE_PROFILE, MODE, BEAM_LABELS}``, makes the target a pseudo
 low-beam version of those frames (the paper's 64 -> 16* setting, where no real 16-beam scans
-exist): the beam toolkit drops beams online, as the distillation's middle domain does.
+exist): the beam toolkit drops beams online, as the distillation's middle domain does, its beam
+labels read as every ``BEAM_LABELS`` is (:mod:`st3d_plugin.beams.label_source`).
 
 The training loader has non-persistent workers: they start each epoch from the main process's
 dataset, so a bank refreshed between epochs reaches them.
@@ -21,6 +22,7 @@ from typing import Any, Mapping, Optional, Sequence, Tuple
 import numpy as np
 from torch.utils.data import DataLoader
 
+from st3d_plugin.beams.label_source import DEFAULT_BEAM_LABELS, BeamLabelSource
 from st3d_plugin.beams.plan import Stage, parse_mode
 from st3d_plugin.beams.profiles import load_profile
 from st3d_plugin.data.kitti_dataset import KittiDataset
@@ -30,6 +32,7 @@ from st3d_plugin.errors import InputError
 from st3d_plugin.selftrain.pseudo_labels import PseudoLabelBank
 
 PSEUDO_BEAMS_KEYS = ("SOURCE_PROFILE", "MODE", "BEAM_LABELS")
+PSEUDO_BEAM_LABELS = "DATA_CONFIG_TAR.PSEUDO_BEAMS.BEAM_LABELS"
 
 
 class PseudoLabelSource:
@@ -57,22 +60,24 @@ class TargetData:
     test: DataLoader
 
 
-def split_target_config(data_cfg_tar: Mapping[str, Any]) -> Tuple[dict, Optional[Stage], str]:
-    """(the KittiDataset config, the PSEUDO_BEAMS stage or None, its beam labelling method)."""
+def split_target_config(data_cfg_tar: Mapping[str, Any]
+                        ) -> Tuple[dict, Optional[Stage], Optional[BeamLabelSource]]:
+    """(the KittiDataset config, the PSEUDO_BEAMS stage and its beam labels, or None, None)."""
     cfg = copy.deepcopy(dict(data_cfg_tar))
     block = cfg.pop("PSEUDO_BEAMS", None)
     if block is None:
-        return cfg, None, "ring"
+        return cfg, None, None
     if not isinstance(block, Mapping) or set(block) - set(PSEUDO_BEAMS_KEYS) or \
             not {"SOURCE_PROFILE", "MODE"} <= set(block):
         raise InputError(f"DATA_CONFIG_TAR.PSEUDO_BEAMS={block!r} should be a mapping with "
                          f"SOURCE_PROFILE and MODE (and optional BEAM_LABELS)")
     stage = parse_mode(str(block["MODE"]), load_profile(block["SOURCE_PROFILE"]).beams)
-    return cfg, stage, str(block.get("BEAM_LABELS", "ring"))
+    return cfg, stage, BeamLabelSource.parse(block.get("BEAM_LABELS", DEFAULT_BEAM_LABELS),
+                                             PSEUDO_BEAM_LABELS)
 
 
-def _view(loader: DataLoader, dataset: KittiDataset, stage: Optional[Stage], beam_labels: str,
-          seed: int) -> DataLoader:
+def _view(loader: DataLoader, dataset: KittiDataset, stage: Optional[Stage],
+          beam_labels: Optional[BeamLabelSource], seed: int) -> DataLoader:
     if stage is None:
         return loader
     return paired_loader(loader, MiddleDomainDataset(dataset, stage, beam_labels=beam_labels,
