@@ -6,8 +6,10 @@ so a typo on the command line cannot silently train the wrong model.
 from __future__ import annotations
 
 import os
+import re
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any, Iterator, Mapping, Sequence, Union
 
 import yaml
 from easydict import EasyDict
@@ -155,3 +157,19 @@ def resolve_keys(block: Any, table: KeyTable, where: str) -> EasyDict:
             raise InputError(f"{where}.{key}={value!r} should be {wanted}")
         out[key] = value
     return out
+
+
+@contextmanager
+def naming_the_config(cfg_file: Union[str, os.PathLike], cfg: Mapping[str, Any],
+                      how: str = "with its bases and --set") -> Iterator[None]:
+    """An InputError about a key of the config (``DATA_CONFIG.X=... should be ...``, raised deep
+    in the data layer, which knows the key but not the file) also names the file it was read
+    from, and ``how`` it was changed."""
+    try:
+        yield
+    except InputError as exc:
+        text = str(exc)
+        section = re.split(r"[.=\[:\s]", text, maxsplit=1)[0]
+        if section in cfg and not text.startswith(str(cfg_file)):
+            raise InputError(f"{cfg_file} ({how}): {text}") from exc
+        raise

@@ -73,3 +73,16 @@ def test_resolve_keys_fills_defaults_and_rejects_bad_keys():
         resolve_keys({"NAME": "x", "SUB": {"ON": 1}}, table, "OPT")
     with pytest.raises(InputError, match="OPT.LR=-1 should be a number > 0"):
         resolve_keys({"NAME": "x", "LR": -1}, table, "OPT")
+
+
+def test_an_error_about_a_config_key_names_the_file_it_was_read_from():
+    from st3d_plugin.config import naming_the_config
+
+    cfg = {"DATA_CONFIG": {"VOXEL_SIZE": [0.16]}}
+    with pytest.raises(InputError, match=r"^a\.yaml \(with its bases and --set\): "
+                                         r"DATA_CONFIG\.VOXEL_SIZE=\[0\.16\] should be"):
+        with naming_the_config("a.yaml", cfg):
+            raise InputError("DATA_CONFIG.VOXEL_SIZE=[0.16] should be three numbers")
+    with pytest.raises(InputError, match=r"^frame 7: truncated$"):  # not about the config
+        with naming_the_config("a.yaml", cfg):
+            raise InputError("frame 7: truncated")

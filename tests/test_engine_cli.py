@@ -108,3 +108,17 @@ def test_a_diverged_run_is_one_clear_line_and_its_own_exit_code(workdir, monkeyp
     err = capsys.readouterr().err
     assert "non-finite loss at epoch 1, iteration 2 (loss_cls=nan)" in err
     assert "Traceback" not in err
+
+
+def test_a_bad_data_value_names_the_config_file_and_the_key(workdir, monkeypatch, capsys):
+    """Checked where the config is read (the dataset), named with the file the user gave."""
+    monkeypatch.chdir(workdir)
+    bad = workdir / "bad_rot.yaml"
+    bad.write_text(f"_BASE_CONFIG_: {CFG}\nDATA_CONFIG:\n    DATA_AUGMENTOR:\n"
+                   "        AUG_CONFIG_LIST:\n            - NAME: random_world_rotation\n"
+                   "              WORLD_ROT_ANGLE: '0.5'\n")
+    assert main(["train", "--cfg_file", str(bad), "--set", "DATA_CONFIG.DATA_PATH", DATA,
+                 "--workers", "0", "--extra_tag", "bad"]) == 2
+    err = capsys.readouterr().err
+    assert f"{bad} (with its bases and --set): DATA_CONFIG.DATA_AUGMENTOR.AUG_CONFIG_LIST[0]." \
+        "WORLD_ROT_ANGLE='0.5' should be" in err

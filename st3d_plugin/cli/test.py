@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 
 from st3d_plugin.cli.train import add_config_command, read_config, setup_logging
+from st3d_plugin.config import naming_the_config
 
 
 def cmd_test(args: argparse.Namespace) -> int:
@@ -25,8 +26,9 @@ def cmd_test(args: argparse.Namespace) -> int:
     logger = setup_logging(output_dir / f"log_eval_{time.strftime('%Y%m%d-%H%M%S')}.txt", True)
     logger.info("st3d-ld test --cfg_file %s --ckpt %s --set %s", args.cfg_file, args.ckpt,
                 " ".join(args.set_cfgs))
-    evaluate_detector(cfg, args.ckpt, output_dir, context.device, batch_size=args.batch_size,
-                      workers=args.workers)
+    with naming_the_config(args.cfg_file, cfg):
+        evaluate_detector(cfg, args.ckpt, output_dir, context.device, batch_size=args.batch_size,
+                          workers=args.workers)
     print(f"results in {output_dir / 'result.json'}")
     return 0
 

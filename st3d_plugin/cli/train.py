@@ -21,7 +21,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from st3d_plugin.config import apply_overrides, load_config
+from st3d_plugin.config import apply_overrides, load_config, naming_the_config
 from st3d_plugin.engine.results_log import RESULTS_LOGGER, is_result  # no torch
 
 LOGGER_NAME = "st3d_plugin"
@@ -98,12 +98,33 @@ def minutes(text: str) -> float:
     return value
 
 
+def _train(cfg: Any, args: argparse.Namespace, method: Any, output_dir: Path, options: Any,
+           self_training: bool) -> str:
+    """The pretraining, then the self-training if the config has one; the message to show."""
+    from st3d_plugin.pretrain import PretrainJob
+
+    if self_training and args.ckpt is not None:
+        pretrained, message = Path(args.ckpt), f"self-training from --ckpt {args.ckpt}"
+    else:
+        result = method(PretrainJob(cfg, output_dir, options, epochs=args.epochs,
+                                    init_ckpt=args.ckpt, stage_ckpt=args.stage_ckpt))
+        pretrained, message = result.checkpoint, result.message
+    if self_training:
+        from st3d_plugin.selftrain.loop import self_train
+
+        if options.context.is_main:
+            print(message)
+        adapted = self_train(cfg, pretrained, output_dir / "self_train", options)
+        message = f"self-training done; final model {adapted.checkpoint}"
+    return message
+
+
 def cmd_train(args: argparse.Namespace) -> int:
     cfg = read_config(args)
     from st3d_plugin.engine.distributed import init_distributed, shutdown_distributed
     from st3d_plugin.engine.options import TrainOptions
     from st3d_plugin.engine.pipeline import output_dir_for
-    from st3d_plugin.pretrain import PretrainJob, get_method
+    from st3d_plugin.pretrain import get_method
 
     self_training = "SELF_TRAIN" in cfg
     method = get_method(args.pretrain or cfg.get("PRETRAIN_METHOD", "source"))
@@ -117,19 +138,8 @@ def cmd_train(args: argparse.Namespace) -> int:
                            seed=args.seed, max_ckpt_save_num=args.max_ckpt_save_num,
                            ckpt_save_interval_minutes=args.ckpt_save_interval_minutes)
     try:
-        if self_training and args.ckpt is not None:
-            pretrained, message = Path(args.ckpt), f"self-training from --ckpt {args.ckpt}"
-        else:
-            result = method(PretrainJob(cfg, output_dir, options, epochs=args.epochs,
-                                        init_ckpt=args.ckpt, stage_ckpt=args.stage_ckpt))
-            pretrained, message = result.checkpoint, result.message
-        if self_training:
-            from st3d_plugin.selftrain.loop import self_train
-
-            if context.is_main:
-                print(message)
-            adapted = self_train(cfg, pretrained, output_dir / "self_train", options)
-            message = f"self-training done; final model {adapted.checkpoint}"
+        with naming_the_config(args.cfg_file, cfg):
+            message = _train(cfg, args, method, output_dir, options, self_training)
     finally:
         shutdown_distributed()
     if context.is_main:

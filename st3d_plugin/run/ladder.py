@@ -28,6 +28,7 @@ import torch
 from st3d_plugin.distill.progressive import plan_from_config, resolve_ld_config
 from st3d_plugin.engine.distributed import DistContext
 from st3d_plugin.engine.options import TrainOptions
+from st3d_plugin.config import naming_the_config
 from st3d_plugin.errors import InputError
 from st3d_plugin.fileio import PathLike, atomic_write_text
 from st3d_plugin.identity import describe, differences, digest, plain
@@ -35,7 +36,7 @@ from st3d_plugin.run.data import Data, prepare_data
 from st3d_plugin.run.presets import SETTINGS, RunPreset
 from st3d_plugin.run.registry import get_step
 from st3d_plugin.run.report import clock, format_table, setting_summary
-from st3d_plugin.run.steps import step_config
+from st3d_plugin.run.steps import config_file, step_config
 
 RESULT = "result.json"
 DEFINITION = "definition.json"  # written when a step starts: what its folder is computed from
@@ -152,7 +153,10 @@ class SettingRun:
             start, cpu = time.monotonic(), _cpu_s()
             checkpoints = {need: self.results[need]["checkpoint"] for need in spec.needs}
             cfg = self.step_config(step, checkpoints)
-            stored = {"definition": definition, **spec.compute(self, cfg, out_dir, checkpoints)}
+            with naming_the_config(config_file(self.setting, step), cfg,
+                                   "with the run preset's SET and STEP_SET"):
+                stored = {"definition": definition,
+                          **spec.compute(self, cfg, out_dir, checkpoints)}
             stored["wall_s"] = round(time.monotonic() - start, 1)
             stored["cpu_s"] = round(_cpu_s() - cpu, 1)
             atomic_write_text(path, json.dumps(stored, indent=2, sort_keys=True) + "\n")

@@ -43,10 +43,15 @@ ST3D_CONFIGS = config_dir("st3d")
 EVAL_SECTIONS = ("CLASS_NAMES", "MODEL", "DATA_CONFIG_TAR")  # what evaluate_on_target reads
 
 
+def config_file(setting: Setting, step: str) -> Path:
+    """configs/st3d/<setting prefix><step leaf>.yaml"""
+    return ST3D_CONFIGS / f"{setting.prefix}{get_step(step).leaf}.yaml"
+
+
 def step_config(setting: Setting, step: str, data: Data, preset: RunPreset) -> Any:
     """The step's config: configs/st3d/<prefix><leaf>.yaml, the run's data and splits, the
     preset's SET and STEP_SET, and the target (a pseudo target's mode, or the real target)."""
-    cfg = load_config(ST3D_CONFIGS / f"{setting.prefix}{get_step(step).leaf}.yaml")
+    cfg = load_config(config_file(setting, step))
     values: Dict[str, Any] = {
         "DATA_CONFIG.DATA_PATH": str(data.source_root),
         "DATA_CONFIG.DATA_SPLIT.train": data.source_train,
