@@ -7,7 +7,7 @@ here; the default one, the offset-lines fit, in ``offset_lines`` (its starting l
 """
 from __future__ import annotations
 
-from typing import Callable, Dict, Optional, Sequence
+from typing import Callable, Dict, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -130,7 +130,8 @@ METHOD_ALIASES = {"default": "offset_lines"}
 
 
 def fit_beam_model(frames: Sequence[np.ndarray], num_beams: int, *, seed: int = 0,
-                   n_init: int = 3, source: str = "frames") -> OffsetLineBeams:
+                   n_init: int = 3, source: str = "frames",
+                   tilt: Optional[Tuple[float, float]] = None) -> OffsetLineBeams:
     """The default labeller fitted once on one or more frames of a sensor, pooled: pass it to
     ``label_beams(..., model=)`` to label later frames of that sensor without refitting.
     Pooling frames shows each laser at more ranges, which pins its line better; a one-off fit
@@ -141,21 +142,31 @@ def fit_beam_model(frames: Sequence[np.ndarray], num_beams: int, *, seed: int = 
     for i, frame in enumerate(frames):
         validate_points(frame, f"{source}[{i}]")
     pooled = np.concatenate([np.asarray(f)[:, :3] for f in frames])
-    return OffsetLineBeams(num_beams, seed=seed, n_init=n_init).fit(pooled, source)
+    return OffsetLineBeams(num_beams, seed=seed, n_init=n_init, tilt=tilt).fit(pooled, source)
 
 
 def label_beams(points: np.ndarray, num_beams: int, method: str = "default", *,
                 ring: np.ndarray | None = None, seed: int = 0, source: str = "points",
-                model: OffsetLineBeams | None = None) -> np.ndarray:
+                model: OffsetLineBeams | None = None,
+                tilt: Optional[Tuple[float, float]] = None) -> np.ndarray:
     """Beam label per point (int64, input order, 0 = lowest beam) by the named method; with a
-    ``model`` from ``fit_beam_model`` the default method only predicts (no fit per frame)."""
+    ``model`` from ``fit_beam_model`` the default method only predicts (no fit per frame).
+    ``tilt`` (default method only): the mount's (roll_deg, pitch_deg) from calibration, for
+    data stored in a frame whose z is not the spin axis (docs/beams_labelling.md, "Tilted
+    mounts")."""
     name = METHOD_ALIASES.get(method, method)
     if name not in METHODS:
         raise InputError(f"unknown beam labelling method {method!r}; known: "
                          f"{sorted(set(METHODS) | set(METHOD_ALIASES))}")
     validate_points(points, source)
     check_num_beams(num_beams, points.shape[0], source)
-    if model is None:
+    if tilt is not None and (name != "offset_lines" or model is not None):
+        raise InputError(f"{source}: tilt= is an option of the default method's fit "
+                         f"(method={method!r}{', model= given' if model is not None else ''})")
+    if tilt is not None:
+        fitted = OffsetLineBeams(num_beams, seed=seed, tilt=tilt).fit(points, source)
+        labels = fitted.predict(points)
+    elif model is None:
         labels = METHODS[name](points, num_beams, ring, seed, source)
     elif name != "offset_lines":
         raise InputError(f"{source}: model= is a fitted offset_lines labeller; method={method!r} "

@@ -64,11 +64,18 @@ class OffsetLineBeams:
     lookup table, so lines may cross. Needs neither point order nor a ring column. The lasers'
     geometry is fixed per sensor: fit once (``fit_beam_model``, optionally on several frames)
     and ``predict`` later frames, which costs a few ms per frame.
+
+    ``tilt``: the mount's (roll_deg, pitch_deg) from calibration when z is not the spin axis
+    (data stored in a vehicle frame): scans are rotated into the level frame (``rotation_``)
+    before the fit and before every prediction; None (default) and (0, 0) fit exactly as a level
+    scan (docs/beams_labelling.md, "Tilted mounts").
     """
 
     def __init__(self, num_beams: int, seed: int = 0, n_init: int = 1, n_sample: int = 8192,
-                 min_range: float = 3.0, max_slope: float = 0.6) -> None:
+                 min_range: float = 3.0, max_slope: float = 0.6,
+                 tilt: Optional[Tuple[float, float]] = None) -> None:
         self.num_beams = num_beams
+        self.tilt = tilt
         self.seed = seed
         self.n_init = n_init
         self.n_sample = n_sample
@@ -84,6 +91,9 @@ class OffsetLineBeams:
             raise InputError(f"{source}: max_slope={self.max_slope!r} should be > 0")
         if isinstance(self.n_init, bool) or not isinstance(self.n_init, int) or self.n_init < 1:
             raise InputError(f"{source}: n_init={self.n_init!r} should be a positive integer")
+        mount = mount_rotation(self.tilt, source)  # None unless a calibrated roll / pitch
+        if mount is not None:  # in the level frame the scan is fitted as any level scan
+            points = np.stack(_rotate(tuple(points[:, i] for i in range(3)), mount), axis=1)
         far = np.flatnonzero(horizontal_range(points) > self.min_range)
         if far.size < 4 * K:
             raise InputError(f"{source}: only {far.size} points lie beyond min_range="
@@ -110,6 +120,7 @@ class OffsetLineBeams:
         fit = best[1]
         order = np.argsort(fit.intercepts + fit.slopes * fit.u_ref)  # lowest beam first
         self.axis_offset_, self.grid_, self.gap_ = fit.axis, fit.grid, fit.gap
+        self.rotation_ = mount  # data frame -> level frame (R @ p); None for a level mount
         self.intercepts_, self.slopes_ = fit.intercepts[order], fit.slopes[order]
         self.table_ = NearestLineTable(self.intercepts_, self.slopes_, *self.grid_)
         return self
@@ -126,7 +137,8 @@ class OffsetLineBeams:
         self._check_fitted()
         step = max(points.shape[0] // self.n_sample, 1)
         sub = points[::step]
-        u, v = _line_coords(sub[:, 0], sub[:, 1], sub[:, 2], self.axis_offset_)
+        u, v = _line_coords(*_rotate(tuple(sub[:, i] for i in range(3)),
+                                     getattr(self, "rotation_", None)), self.axis_offset_)
         lab = self.table_.assign(u, v) if labels is None else labels[::step]
         far = u < 1.0 / self.min_range
         if not far.any():
@@ -138,9 +150,44 @@ class OffsetLineBeams:
         """Index (0 = lowest) of the nearest fitted line for every point (any frame of the
         sensor the lines were fitted on)."""
         self._check_fitted()
-        x, y, z = (points[:, i] for i in range(3))
+        x, y, z = _rotate(tuple(points[:, i] for i in range(3)), getattr(self, "rotation_", None))
         u, v = _line_coords(x, y, z, self.axis_offset_)
         return self.table_.assign(u, v)
+
+
+def mount_rotation(tilt: Optional[Tuple[float, float]], source: str = "points"
+                   ) -> Optional[np.ndarray]:
+    """The rotation (3x3, R @ p) from the data frame to the sensor's level frame for a
+    calibrated mount ``tilt = (roll_deg, pitch_deg)``: data = Ry(pitch) Rx(roll) sensor
+    (roll about x, then pitch about y), so R = (Ry Rx)^T. None for ``None`` and a zero tilt
+    (level frames are fitted exactly as before)."""
+    if tilt is None:
+        return None
+    if isinstance(tilt, str):
+        raise InputError(f"{source}: tilt={tilt!r} should be None or (roll_deg, pitch_deg)")
+    try:
+        roll, pitch = (float(t) for t in tilt)
+    except (TypeError, ValueError):
+        raise InputError(f"{source}: tilt={tilt!r} should be None or (roll_deg, pitch_deg)"
+                         ) from None
+    if not (np.isfinite(roll) and np.isfinite(pitch) and abs(roll) <= 45 and abs(pitch) <= 45):
+        raise InputError(f"{source}: tilt={tilt!r}: roll and pitch should be finite degrees "
+                         "within +-45")
+    if roll == 0.0 and pitch == 0.0:
+        return None
+    p, r = np.radians(pitch), np.radians(roll)
+    Ry = np.array([[np.cos(p), 0.0, np.sin(p)], [0.0, 1.0, 0.0], [-np.sin(p), 0.0, np.cos(p)]])
+    Rx = np.array([[1.0, 0.0, 0.0], [0.0, np.cos(r), -np.sin(r)], [0.0, np.sin(r), np.cos(r)]])
+    return (Ry @ Rx).T
+
+
+def _rotate(xyz: Tuple[np.ndarray, ...], rotation: Optional[np.ndarray]
+            ) -> Tuple[np.ndarray, ...]:
+    """x, y, z in the level frame (R @ p), in the inputs' precision; unchanged without R."""
+    if rotation is None:
+        return xyz
+    R = rotation.astype(xyz[0].dtype)
+    return tuple(R[i, 0] * xyz[0] + R[i, 1] * xyz[1] + R[i, 2] * xyz[2] for i in range(3))
 
 
 def _fit_lines(xyz: Tuple[np.ndarray, ...], K: int, axis: Tuple[float, float], min_range: float,

@@ -13,7 +13,7 @@ default (kmeans, uniform, ring) label each frame on its own, as ``label_beams`` 
 """
 from __future__ import annotations
 
-from typing import Callable, Optional
+from typing import Callable, Optional, Tuple
 
 import numpy as np
 
@@ -31,8 +31,10 @@ class SensorLabeller:
 
     def __init__(self, num_beams: int, method: str = "default", *,
                  reference: Optional[Callable[[], np.ndarray]] = None, reference_name: str = "",
-                 seed: int = 0, min_coverage: float = MIN_COVERAGE) -> None:
+                 seed: int = 0, min_coverage: float = MIN_COVERAGE,
+                 tilt: Optional[Tuple[float, float]] = None) -> None:
         self.num_beams = num_beams
+        self.tilt = tilt  # the mount's (roll_deg, pitch_deg) from calibration, or None (level)
         self.method = method
         self.reference = reference
         self.reference_name = reference_name or "the reference frame"
@@ -51,7 +53,7 @@ class SensorLabeller:
         starting worker processes, so that they share one fit."""
         if self.fits_once and self._model is None:
             self._model = fit_beam_model([self.reference()], self.num_beams, seed=self.seed,
-                                         source=self.reference_name)
+                                         source=self.reference_name, tilt=self.tilt)
         return self
 
     @property
@@ -72,12 +74,16 @@ class SensorLabeller:
                     and not empty_beams(labels, self.num_beams).size):
                 return labels
             self.refits += 1  # not this sensor's geometry (or a beam went empty): fit the frame
+        tilt = self.tilt if METHOD_ALIASES.get(self.method, self.method) == "offset_lines" else None
         return label_beams(points, self.num_beams, self.method, ring=ring, seed=seed,
-                           source=source)
+                           source=source, tilt=tilt)
 
     def describe(self) -> dict:
         """What a manifest records of the labelling: a change of reference changes labels."""
         if not self.fits_once:
             return {"method": self.method, "fit": "per frame"}
-        return {"method": self.method, "fit": "once", "reference": self.reference_name,
-                "min_coverage": self.min_coverage}
+        out = {"method": self.method, "fit": "once", "reference": self.reference_name,
+               "min_coverage": self.min_coverage}
+        if self.tilt is not None:  # absent for a level sensor: old manifests stay equal
+            out["tilt"] = list(self.tilt)
+        return out

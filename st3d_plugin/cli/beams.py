@@ -69,7 +69,8 @@ def _sensor_labeller(files: List[Tuple[Path, Path]], beams: int,
     the folder's first scan (sorted), and checked on every scan."""
     first, rel = files[0]
     return SensorLabeller(beams, args.method, reference=partial(read_points, first, args.format),
-                          reference_name=rel.as_posix(), seed=args.seed)
+                          reference_name=rel.as_posix(), seed=args.seed,
+                          tilt=getattr(args, "tilt", None))
 
 
 def _fit_reference(labeller: SensorLabeller) -> None:
@@ -118,12 +119,25 @@ def _add_common(parser: argparse.ArgumentParser, beams_required: bool = False) -
     parser.add_argument("--method", default="default",
                         help="beam labelling method: default, kmeans, uniform, ring")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--tilt", type=_tilt, default=None, metavar="ROLL,PITCH",
+                        help="the LiDAR mount's roll and pitch in degrees (calibration), for "
+                             "scans stored in a frame whose z is not the spin axis (e.g. a "
+                             "vehicle frame); default method only")
+
+
+def _tilt(text: str):
+    try:
+        roll, pitch = (float(t) for t in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--tilt {text!r}: give ROLL,PITCH in degrees "
+                                         "(e.g. 0.5,-1.2)") from None
+    return (roll, pitch)
 
 
 def cmd_label(args: argparse.Namespace) -> int:
     points = read_points(args.file, args.format)
     labels = label_beams(points, args.beams, args.method, ring=_ring(points, args.format),
-                         seed=args.seed, source=str(args.file))
+                         seed=args.seed, source=str(args.file), tilt=args.tilt)
     buffer = io.BytesIO()
     np.save(buffer, labels)
     atomic_write_bytes(args.output, buffer.getvalue())
@@ -291,7 +305,7 @@ def cmd_preview(args: argparse.Namespace) -> int:
     beams = _beams(args)
     stage = parse_mode(args.mode, beams)
     labels = label_beams(points, beams, args.method, ring=_ring(points, args.format),
-                         seed=args.seed, source=str(args.file))
+                         seed=args.seed, source=str(args.file), tilt=args.tilt)
     keep = downsample_mask(points, stage, beams, labels=labels,
                            seed=frame_seed(Path(args.file).name, args.seed), source=str(args.file))
     render_preview(args.output, points, labels, keep,
