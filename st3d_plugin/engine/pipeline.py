@@ -6,13 +6,11 @@ distillation, self-training) call them with their own hooks.
 """
 from __future__ import annotations
 
-import json
 import logging
 from pathlib import Path
 from typing import Any, Dict, Mapping, Optional, Sequence, Tuple
 
 import torch
-import yaml
 
 from st3d_plugin.data.loader import build_dataloader
 from st3d_plugin.engine.checkpoint import load_model_state
@@ -21,10 +19,10 @@ from st3d_plugin.engine.evaluation import evaluate
 from st3d_plugin.engine.factory import build_trainer
 from st3d_plugin.engine.hooks import HookBase
 from st3d_plugin.engine.options import TrainOptions
-from st3d_plugin.engine.run_record import claim_run_dir
+from st3d_plugin.engine.run_record import claim_run_dir, save_config
 from st3d_plugin.engine.trainer import Trainer
 from st3d_plugin.errors import InputError
-from st3d_plugin.fileio import PathLike, atomic_write_text
+from st3d_plugin.fileio import PathLike
 from st3d_plugin.models.build import build_detector
 
 LOGGER = logging.getLogger(__name__)
@@ -43,11 +41,6 @@ def _check_config(cfg: Mapping[str, Any], training: bool) -> None:
     missing = [key for key in required if key not in cfg]
     if missing:
         raise InputError(f"config lacks top-level keys {missing}")
-
-
-def save_config(cfg: Mapping[str, Any], path: Path) -> None:
-    """The resolved config (bases merged, --set applied) beside the outputs, for provenance."""
-    atomic_write_text(path, yaml.safe_dump(json.loads(json.dumps(cfg)), sort_keys=False))
 
 
 def load_weights(model: torch.nn.Module, path: PathLike) -> None:

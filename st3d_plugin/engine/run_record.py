@@ -49,6 +49,11 @@ def _sections(config: Any, reads: Sequence[str]) -> Any:
     return {key: config[key] for key in reads if key in config}
 
 
+def save_config(cfg: Mapping[str, Any], path: Path) -> None:
+    """The resolved config (bases merged, --set applied) as YAML, for provenance."""
+    atomic_write_text(path, yaml.safe_dump(plain(cfg), sort_keys=False))
+
+
 def claim_run_dir(output_dir: Path, cfg: Mapping[str, Any], options: Mapping[str, Any],
                   reads: Sequence[str], record_name: str = RECORD_NAME) -> str:
     """Write ``config.yaml`` and ``record_name`` in ``output_dir`` unless they are there; refuse
@@ -81,6 +86,6 @@ def claim_run_dir(output_dir: Path, cfg: Mapping[str, Any], options: Mapping[str
                              f"({describe(differences({'config': old_config}, {'config': config}))})"
                              "; use another --extra_tag / output folder")
     else:
-        atomic_write_text(config_path, yaml.safe_dump(full, sort_keys=False))
+        save_config(full, config_path)
     atomic_write_text(record_path, json.dumps(record, indent=2, sort_keys=True) + "\n")
     return record["config_sha256"]

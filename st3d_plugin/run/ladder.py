@@ -67,7 +67,7 @@ class SettingRun:
         self.data = data
         self.root = run.output / run.preset.name / name / f"seed_{seed}"
         self.results: Dict[str, Dict[str, Any]] = {}
-        self._identities: Dict[str, str] = {}
+        self._definitions: Dict[str, Dict[str, Any]] = {}
 
     # -- StepContext ---------------------------------------------------------------------------
     @property
@@ -96,7 +96,13 @@ class SettingRun:
                                                           self.preset), checkpoints)
 
     def definition(self, step: str) -> Dict[str, Any]:
-        """What the step computes from, with data and checkpoints as identities, not paths."""
+        """What the step computes from, with data and checkpoints as identities, not paths
+        (built once per step: it loads and resolves the step's config)."""
+        if step not in self._definitions:
+            self._definitions[step] = self._define(step)
+        return self._definitions[step]
+
+    def _define(self, step: str) -> Dict[str, Any]:
         spec = get_step(step)
         cfg = plain(self.step_config(step, {need: f"<{need} checkpoint>" for need in spec.needs}))
         roots = {str(self.data.source_root): "<source data>",
@@ -107,9 +113,7 @@ class SettingRun:
                 "needs": {need: self.identity(need) for need in spec.needs}}
 
     def identity(self, step: str) -> str:
-        if step not in self._identities:
-            self._identities[step] = digest(self.definition(step))
-        return self._identities[step]
+        return digest(self.definition(step))
 
     def folder(self, step: str) -> Path:
         return self.run.output / STEPS_DIR / f"{step}-{self.identity(step)[:16]}"
@@ -137,26 +141,21 @@ class SettingRun:
         out_dir, definition = self.folder(step), self.definition(step)
         path = out_dir / RESULT
         label = f"{self.name} seed {self.seed}: {spec.label}"
+        _claim_definition(out_dir, definition)  # the folder's one record of its inputs
         if path.is_file():
             stored = json.loads(path.read_text())
-            if stored.get("definition") != definition:
-                raise InputError(f"{path}: holds a result of another definition "
-                                 f"({describe(differences(stored.get('definition'), definition))}"
-                                 f"); delete {out_dir}")
             self.run.announce(f"== {label}: done earlier ({clock(stored['wall_s'])}), reused "
                               f"({out_dir})")
         else:
             self.run.announce(f"== {label}: {spec.describe(self)} (estimated "
                               f"~{clock(spec.estimate(self))} on 2 free cores) in {out_dir}: "
                               f"{self._why(step, definition)}")
-            _start_definition(out_dir, definition)
             start, cpu = time.monotonic(), _cpu_s()
             checkpoints = {need: self.results[need]["checkpoint"] for need in spec.needs}
             cfg = self.step_config(step, checkpoints)
             with naming_the_config(config_file(self.setting, step), cfg,
                                    "with the run preset's SET and STEP_SET"):
-                stored = {"definition": definition,
-                          **spec.compute(self, cfg, out_dir, checkpoints)}
+                stored = dict(spec.compute(self, cfg, out_dir, checkpoints))
             stored["wall_s"] = round(time.monotonic() - start, 1)
             stored["cpu_s"] = round(_cpu_s() - cpu, 1)
             atomic_write_text(path, json.dumps(stored, indent=2, sort_keys=True) + "\n")
@@ -174,9 +173,10 @@ def _replace_strings(node: Any, table: Mapping[str, str]) -> Any:
     return table.get(node, node) if isinstance(node, str) else node
 
 
-def _start_definition(out_dir: Path, definition: Mapping[str, Any]) -> None:
-    """The step folder's definition, written before anything else in it; a folder that holds
-    another one (a digest prefix collision, or a hand edit) is refused, not mixed."""
+def _claim_definition(out_dir: Path, definition: Mapping[str, Any]) -> None:
+    """The step folder's definition, written before anything else in it and checked on every
+    later visit; a folder that holds another one (a digest prefix collision, or a hand edit) is
+    refused, not mixed or reused."""
     path = out_dir / DEFINITION
     if path.is_file():
         try:
