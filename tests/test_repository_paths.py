@@ -9,8 +9,8 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-# /tmp/..., /home/... where the slash starts a path, not where it continues one (output/tmp/,
-# ../home/, ~/work/) or sits in a URL (removed first)
+# a root folder of one machine (tmp, work, home, root, Users, mnt) where its slash starts the path,
+# not where it continues one (output/tmp/, ../home/, ~/work/) or sits in a URL (removed first)
 ABSOLUTE = re.compile(r"(?<![\w.~$/-])/(tmp|work|home|root|Users|mnt)/")
 URL = re.compile(r"\b[a-zA-Z][a-zA-Z0-9+.-]*://\S+")
 
@@ -30,17 +30,18 @@ def absolute_paths(text: str) -> list[tuple[int, str]]:
 
 
 def test_the_pattern():
-    assert absolute_paths("a\n--output /tmp/x\n'/home/me/data'\n") == \
-        [(2, "--output /tmp/x"), (3, "'/home/me/data'")]
-    assert not absolute_paths("output/tmp/x ../home/y ~/work/z https://github.com/home/x /data/")
+    root = "/"  # the examples are built here, so that this file holds no machine path itself
+    assert absolute_paths(f"a\n--output {root}tmp/x\n'{root}home/me/data'\n") == \
+        [(2, f"--output {root}tmp/x"), (3, f"'{root}home/me/data'")]
+    assert not absolute_paths(f"output/tmp/x ../home/y ~/work/z https:/{root}github.com/home/x "
+                              f"{root}data/")
 
 
 def test_no_tracked_file_names_a_machine_path():
-    own = Path(__file__).resolve().relative_to(REPO).as_posix()
-    found = []
+    found = []  # this file included: its examples hold no machine path
     for name in tracked_files():
         path = REPO / name
-        if name == own or not path.is_file():
+        if not path.is_file():
             continue
         try:
             text = path.read_text(encoding="utf-8")
