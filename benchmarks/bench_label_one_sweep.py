@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from st3d_plugin.beams.labelling import fit_beam_model, label_beams
+from st3d_plugin.beams.offset_lines import mount_rotation
 from st3d_plugin.beams.pointio import read_points
 
 REALDATA = Path(__file__).resolve().parents[2] / "shared" / "realdata"
@@ -62,7 +63,11 @@ def main() -> int:
     parser.add_argument("--budget-ms", type=float, default=1000.0,
                         help="the cold call's budget (the unit suite asserted 1 s)")
     parser.add_argument("--check", action="store_true", help="exit 1 when over the budget")
+    parser.add_argument("--tilt", default=None, metavar="ROLL,PITCH",
+                        help="also time the cold call on each sweep turned by this mount (degrees) "
+                        "and labelled with tilt=(ROLL, PITCH)")
     args = parser.parse_args()
+    tilt = None if args.tilt is None else tuple(float(v) for v in args.tilt.split(","))
     over = []
     for name, raw in sweeps(args.sweeps):
         points = raw[np.random.default_rng(0).permutation(len(raw))]  # no raw order to use
@@ -70,7 +75,15 @@ def main() -> int:
         model = fit_beam_model([points], 64)
         reuse = times_ms(lambda: label_beams(points, 64, model=model, source=name), args.repeats)
         best = min(cold)
-        print(json.dumps({"sweep": name, "points": len(points),
+        extra = {}
+        if tilt is not None:  # data = R^T level for the mount's R (data frame -> level frame)
+            turned = points.copy()
+            turned[:, :3] = points[:, :3] @ mount_rotation(tilt).astype(points.dtype)
+            tilted = times_ms(lambda: label_beams(turned, 64, source=name, tilt=tilt),
+                              args.repeats)
+            extra = {"tilt": list(tilt),
+                     "tilted_cold_median_ms": round(statistics.median(tilted), 1)}
+        print(json.dumps({"sweep": name, "points": len(points), **extra,
                           "cold_min_ms": round(best, 1),
                           "cold_median_ms": round(statistics.median(cold), 1),
                           "reuse_median_ms": round(statistics.median(reuse), 1),

@@ -115,9 +115,10 @@ def test_cli_label_takes_the_mount_tilt(sim_sweep, tmp_path, capsys):
     assert "ROLL,PITCH" in capsys.readouterr().err
 
 
-def _table() -> None:
-    """``python tests/test_beams_tilt.py``: agreement of the level sweep and of each
-    tilted copy, labelled with the mount's roll/pitch, on the real
+def _table(with_mount: bool = True) -> None:
+    """``python tests/test_beams_tilt.py [--without-mount]``: agreement of the level sweep and
+    of each tilted copy, labelled with the mount's roll/pitch (or, as before the option, as if
+    level), on the real
     sweeps (points shuffled, seed 0) and the simulated HDL-64E sweep of the tests."""
     import sys
     from pathlib import Path
@@ -144,9 +145,11 @@ def _table() -> None:
         row = [_score(pts, ring, beams, keep)]
         for pitch, roll in cases:
             row.append(_score(tilted(pts, pitch, roll), ring, beams, keep,
-                              tilt=(roll, pitch)))
+                              tilt=(roll, pitch) if with_mount else None))
         print(name, *(f"{a:.4f}" for a in row), sep=" | ", flush=True)
 
 
 if __name__ == "__main__":
-    _table()
+    import sys
+
+    _table("--without-mount" not in sys.argv)
