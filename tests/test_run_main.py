@@ -194,11 +194,20 @@ def test_claims_table_and_report(tmp_path):
               for c in check_claims([kitti, cross])}
     # each finding where the paper makes it: ST3D below direct transfer on single-dataset
     # targets, above it and LD + ST3D above LD across datasets
-    assert claims == {("LD is far above direct", "kitti_16s"): (10.0, 10.0, "yes"),
-                      ("LD is far above direct", "cross"): (2.0, 2.0, "yes"),
-                      ("ST3D alone is below di", "kitti_16s"): (3.0, 3.0, "yes"),
-                      ("ST3D alone is above di", "cross"): (4.0, 4.0, "yes"),
+    # gaps paired by seed: "every seed" when each says so
+    assert claims == {("LD is far above direct", "kitti_16s"): (10.0, 10.0, "yes, every seed"),
+                      ("LD is far above direct", "cross"): (2.0, 2.0, "yes, every seed"),
+                      ("ST3D alone is below di", "kitti_16s"): (3.0, 3.0, "yes, every seed"),
+                      ("ST3D alone is above di", "cross"): (4.0, 4.0, "yes, every seed"),
                       ("LD + ST3D is above LD ", "cross"): (-3.0, 1.0, "mixed")}
+    # a gap whose sign changes from seed to seed is not a finding either way
+    noisy = _summary("kitti_16s", {"direct": [10.0, 12.0], "ld": [13.0, 11.0]})
+    (claim,) = check_claims([noisy])
+    assert claim["per_seed"]["AP_3D"] == [3.0, -1.0] and claim["gaps"]["AP_3D"] == 1.0
+    assert claim["spread"]["AP_3D"] == pytest.approx(2.828427, abs=1e-6)
+    assert claim["agrees"] == "within the seed spread"
+    (one_seed,) = check_claims([_summary("kitti_16s", {"direct": [10.0], "ld": [13.0]})])
+    assert one_seed["agrees"] == "yes" and one_seed["spread"]["AP_3D"] is None
     table = format_table(kitti)
     assert "mean ± std over seeds [0, 1]" in table
     assert "\ndirect transfer  21.00 ± 1.41  11.00 ± 1.41       1:01      1:30\n" in table
@@ -209,8 +218,8 @@ def test_claims_table_and_report(tmp_path):
     text = report.read_text()
     assert "| LD + ST3D | 30.00 ± 1.41 | 20.00 ± 1.41 | 1:01 | 1:30 |" in text
     assert report == tmp_path / "benchmark.md"
-    assert "across datasets (Waymo -> nuScenes: 20.97 vs 19.12 AP_3D) | cross | -3.00 | +1.00 " \
-        "| mixed |" in text
+    assert "across datasets (Waymo -> nuScenes: 20.97 vs 19.12 AP_3D) | cross | -3.00 ± 0.00 | " \
+        "+1.00 ± 0.00 | mixed |" in text
     for name in ("kitti_16s", "cross"):
         assert (tmp_path / "img" / f"benchmark_{name}.png").stat().st_size > 1000
 

@@ -156,11 +156,28 @@ CLAIMS = (("source_val", "direct", "all", "direct transfer loses much of the sou
                                                 "map (Table 5)"))
 
 
+def _verdict(per_seed: Mapping[str, Sequence[float]]) -> str:
+    """Whether the gaps' signs agree with a finding: "yes" (both metrics positive), "no" (both
+    negative) or "mixed"; with several seeds the gaps are paired by seed (each seed's rows
+    share its source model), "every seed" when each seed says so, and "within the seed spread"
+    when a metric's gap changes sign from seed to seed."""
+    signs = set()
+    for gaps in per_seed.values():
+        seen = {gap > 0 for gap in gaps}
+        if len(seen) > 1:
+            return "within the seed spread"
+        signs |= seen
+    if len(signs) > 1:
+        return "mixed"
+    answer = "yes" if signs == {True} else "no"
+    return answer + (", every seed" if len(next(iter(per_seed.values()))) > 1 else "")
+
+
 def check_claims(summaries: Sequence[Mapping[str, Any]]) -> List[Dict[str, Any]]:
-    """Each claim of the paper against each setting that has both rows: the mean AP_BEV and
-    AP_3D gaps (left - right) and whether their signs agree with it ("yes": both positive,
-    "no": both negative, "mixed"). Both metrics are shown because at CPU-sized schedules AP_3D
-    at IoU 0.7 is a few points at most, where one more box matched flips a sign."""
+    """Each claim of the paper against each setting that has both rows: the AP_BEV and AP_3D
+    gaps (left - right) per seed, their mean and std, and the verdict of :func:`_verdict`. Both
+    metrics are shown because at CPU-sized schedules AP_3D at IoU 0.7 is a few points at most,
+    where one more box matched flips a sign."""
     out = []
     for left, right, scope, text in CLAIMS:
         for summary in summaries:
@@ -168,22 +185,30 @@ def check_claims(summaries: Sequence[Mapping[str, Any]]) -> List[Dict[str, Any]]
             rows = {row["method"]: row for row in summary["rows"]}
             if left not in rows or right not in rows or scope not in ("all", kind):
                 continue
-            gaps = {label: statistics.mean(rows[left][label]) - statistics.mean(rows[right][label])
-                    for label, _ in METRICS}
-            signs = {gap > 0 for gap in gaps.values()}
-            agrees = "mixed" if len(signs) > 1 else ("yes" if signs == {True} else "no")
-            out.append({"claim": text, "setting": summary["setting"], "gaps": gaps,
-                        "agrees": agrees})
+            per_seed = {label: [a - b for a, b in zip(rows[left][label], rows[right][label])]
+                        for label, _ in METRICS}
+            out.append({"claim": text, "setting": summary["setting"], "per_seed": per_seed,
+                        "gaps": {label: statistics.mean(gaps) for label, gaps in per_seed.items()},
+                        "spread": {label: statistics.stdev(gaps) if len(gaps) > 1 else None
+                                   for label, gaps in per_seed.items()},
+                        "agrees": _verdict(per_seed)})
     return out
+
+
+def _gap(claim: Mapping[str, Any], label: str) -> str:
+    spread = claim["spread"][label]
+    return f"{claim['gaps'][label]:+.2f}" + ("" if spread is None else f" ± {spread:.2f}")
 
 
 def format_claims(summaries: Sequence[Mapping[str, Any]]) -> str:
     labels = [label for label, _ in METRICS]
     lines = ["## Against the paper", "",
+             "Gaps are left row minus right row, per seed on the same source model, then mean "
+             "± std over the seeds.", "",
              "| paper's finding | setting | " + " | ".join(f"{label} gap (ours)" for label in labels)
              + " | agrees |", "|---|---|" + "---:|" * len(labels) + "---|"]
     for claim in check_claims(summaries):
-        gaps = " | ".join(f"{claim['gaps'][label]:+.2f}" for label in labels)
+        gaps = " | ".join(_gap(claim, label) for label in labels)
         lines.append(f"| {claim['claim']} | {claim['setting']} | {gaps} | {claim['agrees']} |")
     return "\n".join(lines) + "\n"
 
