@@ -49,9 +49,12 @@ def test_self_distillation_of_pointpillars_is_zero():
     hook.prepare(torch.device("cpu"))
     student.eval()  # batch norm in eval on both sides: the same network on the same scan
     batch = student(paired_batch(1, 1))
-    assert hook.losses(batch)["loss_mimic"].item() == 0.0
+    same = hook.losses(batch)["loss_mimic"].item()
     other = student(paired_batch(1, 2))
-    assert hook.losses(other)["loss_mimic"].item() > 0
+    different = hook.losses(other)["loss_mimic"].item()
+    # the teacher's BatchNorms are folded into its convolutions: the same function up to float
+    # rounding, so the distance to itself is rounding, far below that to another scan
+    assert 0 <= same < 1e-4 * different, (same, different)
 
 
 def test_trained_student_is_a_plain_pointpillars(tmp_path):
