@@ -19,11 +19,18 @@ from st3d_plugin.sim.lidar import sensor_from_profile
 # (profile, scene, sweep) the default labeller still gets wrong, and why
 # (docs/beams_labelling.md, "Where it still fails"): strict, so a fix shows up here
 KNOWN_FAILURES = {
-    ("waymo_top", "garage", 0): "lasers seen at two ranges only settle one line off (alias)",
-    ("wide90_128_gradient", "road", 0): "sparse top lasers (50-100 returns) merge in the fit",
+    ("wide90_128_gradient", "road", 5): "laser 122 (29 returns, 2-3 in the fit's sample) is "
+                                        "fitted into laser 121's line and named missing",
 }
 SPARSE = 20  # a laser with fewer returns in a sweep counts as missing (as in the benchmark)
-CASES = [(name, kind, 0) for name in available_profiles() for kind in SCENE_KINDS]
+# sweep 0 of every profile and scene, and later sweeps that failed before issue 15, item 2:
+# an alias at two ranges (yard 1, narrow_street 7), sparse top lasers merged, named missing or
+# refused (wide90_128_gradient yard 2, 3), ground rings without a firm neighbour (yard 7)
+CASES = [(name, kind, 0) for name in available_profiles() for kind in SCENE_KINDS] + [
+    ("irregular64_offsets", "yard", 1), ("kitti_hdl64e", "yard", 1), ("waymo_top", "yard", 1),
+    ("waymo_top", "narrow_street", 7), ("kitti_hdl64e", "yard", 7),
+    ("wide90_128_gradient", "yard", 2), ("wide90_128_gradient", "yard", 3),
+    ("wide90_128_gradient", "road", 5)]
 
 
 def _shuffled(points, ring, seed):

@@ -16,6 +16,7 @@ from st3d_plugin.errors import InputError
 
 _MIN_SEP = 0.2  # lasers closer than this fraction of the mean gap are not told apart
 _SLOPE_PRIOR = 0.3  # how strongly a zenith region's slope is tied to the scan-wide slope
+_REACH = 0.1  # the vote's histogram reaches this fraction of the zenith span beyond its quantiles
 
 
 class TooFewClusters(InputError):
@@ -32,7 +33,6 @@ class StartLines(NamedTuple):
     intercepts: np.ndarray  # a_k of v = a_k + b_k u, unsorted
     slopes: np.ndarray  # b_k
     u_ref: float  # the sample's median u (1/d): lines are ordered by their height there
-    scan_slope: float  # the best slope over the whole scan (the ridge's fallback target)
     gap: float  # the mean beam gap in v
 
 
@@ -128,8 +128,15 @@ def hough_lines(u: np.ndarray, v: np.ndarray, K: int, max_slope: float, source: 
     u_reg = np.bincount(reg, u, n_reg)[seen] / cnt[seen]
     du = u - np.interp(v, centres[seen], u_reg)
     ext = max_slope * float(quantiles(np.abs(du), [0.99])[0])
-    lo, width = v_lo - ext, gap / oversample
-    n_bins = int(np.ceil((v_hi - v_lo + 2 * ext) / width))
+    width = gap / oversample
+    # sparse lasers beyond the quantiles (an ultra-wide sensor's top lasers: 5-15 points of
+    # the sample) need bins of their own: the histogram reaches the sample's extremes, at most
+    # _REACH of the span beyond the quantiles, in whole bins (the bins within stay put)
+    reach = _REACH * (v_hi - v_lo)
+    below = np.ceil(max(v_lo - max(float(v.min()), v_lo - reach), 0.0) / width)
+    above = np.ceil(max(min(float(v.max()), v_hi + reach) - v_hi, 0.0) / width)
+    lo = v_lo - ext - below * width
+    n_bins = int(np.ceil((v_hi - v_lo + 2 * ext) / width) + below + above)
     # float32 and two overflow bins per slope keep this, the costliest step, cheap
     scaled = ((v - lo) / width).astype(np.float32)
     vote = slice(0, max(u.size // 2, 16 * K))  # half the points choose the slopes
@@ -179,4 +186,4 @@ def hough_lines(u: np.ndarray, v: np.ndarray, K: int, max_slope: float, source: 
     w = profile[nb]
     c = (w * (lo + (nb + 0.5) * width)).sum(1) / np.maximum(w.sum(1), 1e-12)
     b = slope_of_bin[keep]
-    return StartLines(c - b * np.interp(c, centres[seen], u_reg), b, u_ref, b_scan, gap)
+    return StartLines(c - b * np.interp(c, centres[seen], u_reg), b, u_ref, gap)

@@ -6,7 +6,7 @@ split/drop moves; docs/beams_labelling.md has the method and the failures that s
 """
 from __future__ import annotations
 
-from typing import NamedTuple, Optional, Tuple
+from typing import List, NamedTuple, Optional, Tuple, Union
 
 import numpy as np
 
@@ -21,7 +21,10 @@ _FIT_BANDS = 64  # range bands while fitting (labelling uses 128: boundaries exa
 _CLIP = 0.5  # residuals are clipped at this fraction of the beam gap when costing a fit
 _KEEP = 0.95  # a refitted move is kept when it cuts the clipped cost by 5 %
 _TRY = 0.5  # a move is refitted when its split saves this fraction of what its drop costs
+_ALIAS = 8.0  # a line whose points cost this many times the median line's (per point) ...
+_ALIAS_FLOOR = 0.02  # ... plus this fraction of the beam gap is re-sloped (``_reslope``)
 NEAR_RANGE = 1.0  # the fit's range cut for close-range scans (m), see OffsetLineBeams.fit
+_VOTE_RANGE = 3.0  # the range cut (m) for which the Hough vote's 31 slopes are fine enough
 
 
 class LineFit(NamedTuple):
@@ -32,7 +35,7 @@ class LineFit(NamedTuple):
     intercepts: np.ndarray  # a_k of v = a_k + b_k u, in no particular order
     slopes: np.ndarray  # b_k
     u_ref: float  # a typical u (the sample's median): lines are compared in height there
-    scan_slope: float  # the scan-wide slope: the ridge's target for a line without neighbours
+    prior: np.ndarray  # per line, its zenith region's voted slope (the ridge's fallback)
     gap: float  # the mean beam gap in v
     grid: LineGrid  # the nearest-line table's cells
 
@@ -55,17 +58,20 @@ class OffsetLineBeams:
        within 0.2 beam gaps of a more prominent one are dropped; the K most prominent
        remaining peaks of the corrected zenith histogram start the lines;
     3. refinement: alternate nearest-line assignment and per-line least squares (trimmed,
-       slopes lightly ridged towards their firm neighbours' median, spin axis re-estimated),
-       then up to four split/drop moves chosen by cost (split the line whose two-way split
-       saves most, drop the line whose points cost least on their neighbours), each kept
-       only if the refitted lines cut the clipped residual by 5 %;
+       slopes lightly ridged towards their firm neighbours' median, else their region's
+       voted slope; spin axis re-estimated), then up to four moves: split/drop chosen by cost
+       (split the line whose two-way split saves most, drop the line whose points cost least
+       on their neighbours), else a re-slope of the lines whose points cost far more than the
+       median line's (a group of lasers seen at two ranges only, fitted with one wrong slope),
+       each kept only if the refitted lines cut the clipped residual by 5 %;
     4. restarts (``n_init``, default 1): fresh subsamples, the lowest clipped residual wins;
     5. lines that describe no laser of their own (no points, or a laser split between two
        lines) are dropped: a scan that shows fewer beams than ``num_beams`` is refused,
        unless ``fewer_ok`` (``labelling.label_with_profile`` names the lines it keeps).
 
     A close-range scan whose returns beyond ``min_range`` show too few beams (an ultra-wide
-    sensor's upward lasers under a ceiling) is fitted again beyond ``NEAR_RANGE``.
+    sensor's upward lasers under a ceiling) is fitted again beyond ``NEAR_RANGE``, with a
+    Hough slope grid finer in proportion.
 
     Assignment is exact nearest-line per range band, vectorised with a (band, zenith-cell)
     lookup table, so lines may cross. Needs neither point order nor a ring column. The lasers'
@@ -104,31 +110,35 @@ class OffsetLineBeams:
             points = np.stack(_rotate(tuple(points[:, i] for i in range(3)), mount), axis=1)
         d = horizontal_range(points)
         # close-range scans (a garage, an ultra-wide sensor's upward lasers under a ceiling)
-        # hold whole lasers within min_range: when the scan beyond it shows too few beams, the
-        # fit is redone with the returns beyond NEAR_RANGE (scans that fit at min_range fit
-        # exactly as before)
+        # hold whole lasers within min_range: when the scan beyond it shows too few beams (too
+        # few peaks or points, or fewer lines of their own), the fit is redone with the returns
+        # beyond NEAR_RANGE (scans that fit at min_range fit exactly as before)
         ranges = [self.min_range] + ([NEAR_RANGE] if self.min_range > NEAR_RANGE else [])
-        found = []
-        for i, fit_range in enumerate(ranges):
+        # per fit range: (beams it shows, its fit or the vote's refusal)
+        shown: List[Tuple[int, Union[LineFit, TooFewClusters]]] = []
+        for fit_range in ranges:
             try:
-                fit, sample, scored = self._fit_at(points, d, fit_range, False, source)
-                break
+                fit = self._fit_pruned(points, d, fit_range, False, source)
             except TooFewClusters as exc:
-                found.append(exc.found)
-                if i + 1 < len(ranges):
-                    continue
-                if not self.fewer_ok or not max(found):  # no fit range shows num_beams
-                    raise
-                fit_range = ranges[int(np.argmax(found))]  # the first of the most beams seen
-                fit, sample, scored = self._fit_at(points, d, fit_range, True, source)
-        # a laser fitted by two lines (or a line without points) is no beam of its own
-        fit = _prune_lines(sample, fit, scored)
-        if fit.intercepts.size < K and not self.fewer_ok:
-            raise TooFewClusters(
-                f"{source}: the scan shows {fit.intercepts.size} beams, fewer than "
-                f"num_beams={K}: fitting {K} lines split a beam in two or left a line "
-                "without points (a scan missing lasers is labelled with the sensor's profile: "
-                "--profile, label_with_profile)", fit.intercepts.size)
+                shown.append((exc.found, exc))
+                continue
+            if fit.intercepts.size >= K:
+                break
+            shown.append((fit.intercepts.size, fit))
+        else:  # no fit range shows num_beams: the first of those that show the most
+            best = int(np.argmax([count for count, _ in shown]))
+            count, fit = shown[best]
+            fit_range = ranges[best]
+            if isinstance(fit, TooFewClusters) and (not self.fewer_ok or not count):
+                raise fit
+            if not self.fewer_ok:
+                raise TooFewClusters(
+                    f"{source}: the scan shows {count} beams, fewer than num_beams={K}: "
+                    f"fitting {K} lines split a beam in two or left a line without points (a "
+                    "scan missing lasers is labelled with the sensor's profile: --profile, "
+                    "label_with_profile)", count)
+            if isinstance(fit, TooFewClusters):
+                fit = self._fit_pruned(points, d, fit_range, True, source)
         order = np.argsort(fit.intercepts + fit.slopes * fit.u_ref)  # lowest beam first
         self.fit_range_ = fit_range  # the range cut the lines were fitted beyond
         self.axis_offset_, self.grid_, self.gap_ = fit.axis, fit.grid, fit.gap
@@ -136,6 +146,13 @@ class OffsetLineBeams:
         self.intercepts_, self.slopes_ = fit.intercepts[order], fit.slopes[order]
         self.table_ = NearestLineTable(self.intercepts_, self.slopes_, *self.grid_)
         return self
+
+    def _fit_pruned(self, points: np.ndarray, d: np.ndarray, min_range: float,
+                    fewer_ok: bool, source: str) -> LineFit:
+        """``_fit_at``'s lines without those that describe no laser of their own (a laser
+        fitted by two lines, a line without points: ``_prune_lines``)."""
+        fit, sample, scored = self._fit_at(points, d, min_range, fewer_ok, source)
+        return _prune_lines(sample, fit, scored)
 
     def _fit_at(self, points: np.ndarray, d: np.ndarray, min_range: float, fewer_ok: bool,
                 source: str) -> Tuple[LineFit, Tuple[np.ndarray, ...], Optional[Tuple]]:
@@ -191,16 +208,20 @@ class OffsetLineBeams:
 
     def line_centres(self, points: np.ndarray, labels: np.ndarray) -> Tuple[np.ndarray, ...]:
         """Per fitted line, the mean (u, v) = (1/d, z/d) of its points beyond the fit's range
-        cut (NaN for a line without such points): where the data pin the line, even when it
-        is seen at one range only (a ground ring), whose intercept and slope are not."""
+        cut that lie within _CLIP beam gaps of it (NaN for a line without such points): where
+        the data pin the line, even when it is seen at one range only (a ground ring), whose
+        intercept and slope are not. The points of lasers too sparse for a line of their own
+        go to the nearest line and would pull its mean off."""
         self._check_fitted()
         u, v = _line_coords(*_rotate(tuple(points[:, i].astype(np.float64) for i in range(3)),
                                      getattr(self, "rotation_", None)), self.axis_offset_)
-        far = u < 1.0 / getattr(self, "fit_range_", self.min_range)
+        res = v - self.intercepts_[labels] - self.slopes_[labels] * u
+        on = u < 1.0 / getattr(self, "fit_range_", self.min_range)
+        on &= np.abs(res) < _CLIP * self.gap_
         K = self.intercepts_.size
-        n = np.bincount(labels[far], minlength=K).astype(np.float64)
+        n = np.bincount(labels[on], minlength=K).astype(np.float64)
         with np.errstate(invalid="ignore", divide="ignore"):
-            return (np.bincount(labels[far], u[far], K) / n, np.bincount(labels[far], v[far], K) / n)
+            return (np.bincount(labels[on], u[on], K) / n, np.bincount(labels[on], v[on], K) / n)
 
     def predict(self, points: np.ndarray) -> np.ndarray:
         """Index (0 = lowest) of the nearest fitted line for every point (any frame of the
@@ -249,21 +270,26 @@ def _rotate(xyz: Tuple[np.ndarray, ...], rotation: Optional[np.ndarray]
 def _fit_lines(xyz: Tuple[np.ndarray, ...], K: int, axis: Tuple[float, float], min_range: float,
                max_slope: float, source: str, fewer_ok: bool = False
                ) -> Tuple[LineFit, Optional[Tuple]]:
-    """One start of OffsetLineBeams.fit on one subsample: initial lines, refined, repaired
-    (``fewer_ok``: fewer than K lines where the sample shows fewer, see ``hough_lines``), and
-    its ``_cost`` on ``xyz`` where the last repair attempt computed it (else None)."""
+    """One start of OffsetLineBeams.fit on one subsample: initial lines, refined, repaired by
+    split/drop and re-slope moves (``fewer_ok``: fewer than K lines where the sample shows
+    fewer, see ``hough_lines``), and its ``_cost`` on ``xyz`` (None for a single line)."""
     u, v = _line_coords(*xyz, axis)
-    start = hough_lines(u, v, K, max_slope, source, fewer_ok=fewer_ok)
+    # a slope step moves a point at the range cut by (step / min_range): the grid that is fine
+    # enough at 3 m is made finer in proportion for a nearer cut (close-range scans)
+    n_slopes = 1 + 2 * int(np.ceil(15 * max(_VOTE_RANGE / min_range, 1.0)))
+    start = hough_lines(u, v, K, max_slope, source, n_slopes=n_slopes, fewer_ok=fewer_ok)
     v_lo, v_hi = quantiles(v, [0.001, 0.999])
     grid = LineGrid(1.0 / min_range, float(v_lo), float(v_hi), start.gap / 2)  # half-gap cells
     fit = _refine(xyz, LineFit(axis, start.intercepts, start.slopes, start.u_ref,
-                               start.scan_slope, start.gap, grid))
+                               start.slopes, start.gap, grid))
     scored = None
     for _ in range(_MAX_REPAIRS):
-        repaired, scored = _repair(xyz, fit)
-        if repaired is None:
+        moved, scored = _repair(xyz, fit, scored)
+        if moved is None:
+            moved, scored = _reslope(xyz, fit, scored)
+        if moved is None:
             break
-        fit, scored = repaired, None
+        fit = moved
     return fit, scored
 
 
@@ -311,7 +337,8 @@ def _prune_lines(xyz: Tuple[np.ndarray, ...], fit: LineFit, scored: Optional[Tup
             keep[k] = False
     if keep.all():
         return fit
-    return _refine(xyz, fit._replace(intercepts=a[keep], slopes=b[keep]), n_iter=3)
+    return _refine(xyz, fit._replace(intercepts=a[keep], slopes=b[keep], prior=fit.prior[keep]),
+                   n_iter=3)
 
 
 def _line_coords(x: np.ndarray, y: np.ndarray, z: np.ndarray,
@@ -329,9 +356,9 @@ def _refine(xyz: Tuple[np.ndarray, ...], fit: LineFit, n_iter: int = 6, trim: fl
     """Alternate nearest-line assignment and trimmed per-line least squares, re-estimating
     the spin axis each round from the residuals' azimuth dependence. Each slope is lightly
     ridged towards the median slope of its firm neighbours (lines whose u-variance exceeds
-    3 * ridge, i.e. whose data fix their slope), else towards the scan-wide slope: a beam
-    seen at one range only (a ground ring) cannot fix its own slope, and two close lines
-    with free slopes can settle crossed."""
+    3 * ridge, i.e. whose data fix their slope), else towards its zenith region's voted
+    slope (``LineFit.prior``): a beam seen at one range only (a ground ring) cannot fix its
+    own slope, and two close lines with free slopes can settle crossed."""
     axis, a, b, gap = fit.axis, fit.intercepts, fit.slopes, fit.gap
     K = a.size
     x, y, z = xyz
@@ -352,7 +379,7 @@ def _refine(xyz: Tuple[np.ndarray, ...], fit: LineFit, n_iter: int = 6, trim: fl
         cuu = np.bincount(lab, uu * uu, K) / nz - mu * mu
         cuv = np.bincount(lab, uu * vv, K) / nz - mu * mv
         firm = (n > 0) & (cuu > 3 * ridge)
-        target = _neighbour_slope(b, a + b * fit.u_ref, firm, fit.scan_slope)
+        target = _neighbour_slope(b, a + b * fit.u_ref, firm, fit.prior)
         b = np.where(n > 0, (cuv + ridge * target) / (cuu + ridge), b)
         a = np.where(n > 0, mv - b * mu, a)
         # an axis error s along the ray moves a point by -u (v - b u) s off its line
@@ -370,20 +397,41 @@ def _refine(xyz: Tuple[np.ndarray, ...], fit: LineFit, n_iter: int = 6, trim: fl
     return fit._replace(axis=axis, intercepts=a, slopes=b)
 
 
-def _neighbour_slope(b: np.ndarray, height: np.ndarray, firm: np.ndarray, fallback: float,
-                     half: int = 2) -> np.ndarray:
+def _neighbour_slope(b: np.ndarray, height: np.ndarray, firm: np.ndarray,
+                     fallback: np.ndarray, half: int = 2) -> np.ndarray:
     """Median slope of the firm lines among each line and its +-half neighbours in height,
-    else ``fallback``: the lasers of one block share their offset, so a loose slope follows
-    its firm neighbours, while the step between blocks survives."""
+    else the median ``fallback`` slope (zenith regions' voted slopes) of the 2 half + 1 lines
+    nearest in height: the lasers of one block share their offset, so a loose slope follows
+    its firm neighbours, while the step between blocks survives; ground rings, each seen at
+    one range, with no firm line near follow the vote of their region, not the scan-wide
+    slope (the other block's on an HDL-64E in a yard), and the median keeps two lines over
+    one sparse laser alike."""
     order = np.argsort(height)
     idx = np.clip(np.arange(b.size)[:, None] + np.arange(-half, half + 1)[None, :], 0, b.size - 1)
     win = np.sort(np.where(firm[order][idx], b[order][idx], np.inf), axis=1)  # firm first
     count = firm[order][idx].sum(1)
     rows = np.arange(b.size)
     mid = 0.5 * (win[rows, np.maximum(count - 1, 0) // 2] + win[rows, count // 2 - (count == 0)])
+    # the fallback's median over the 2 half + 1 nearest lines (shifted inwards at the ends,
+    # where a clipped window would repeat the outermost line's own vote)
+    first = np.clip(np.arange(b.size) - half, 0, max(b.size - 2 * half - 1, 0))
+    near = np.minimum(first[:, None] + np.arange(2 * half + 1)[None, :], b.size - 1)
     out = np.empty_like(b)
-    out[order] = np.where(count > 0, mid, fallback)
+    out[order] = np.where(count > 0, mid, np.sort(fallback[order][near], axis=1)[:, half])
     return out
+
+
+def _between(values: np.ndarray, good: np.ndarray) -> np.ndarray:
+    """For lines in height order, ``values`` interpolated by rank between the nearest lines
+    below and above with ``good`` set (the nearest one's value at either end; at least one
+    line must be good)."""
+    K = values.size
+    ranks = np.arange(K)
+    below = np.maximum.accumulate(np.where(good, ranks, -1))
+    above = np.minimum.accumulate(np.where(good, ranks, K)[::-1])[::-1]
+    w = np.where(below < 0, 1.0, np.where(above >= K, 0.0,
+                                          (ranks - below) / np.maximum(above - below, 1)))
+    return (1 - w) * values.take(np.maximum(below, 0)) + w * values.take(np.minimum(above, K - 1))
 
 
 def _cost(xyz: Tuple[np.ndarray, ...], fit: LineFit
@@ -395,20 +443,30 @@ def _cost(xyz: Tuple[np.ndarray, ...], fit: LineFit
     return u, lab, v - a.take(lab) - b.take(lab) * u
 
 
-def _repair(xyz: Tuple[np.ndarray, ...], fit: LineFit
+def _clipped_cost(xyz: Tuple[np.ndarray, ...], fit: LineFit, scored: Optional[Tuple]
+                  ) -> Tuple[Tuple, float, np.ndarray]:
+    """(``_cost(xyz, fit)``, reused when given as ``scored``; the clip distance; each sample
+    point's residual clipped to it): what every move weighs."""
+    if scored is None:
+        scored = _cost(xyz, fit)
+    clip = _CLIP * fit.gap
+    return scored, clip, np.minimum(np.abs(scored[2]), clip)
+
+
+def _repair(xyz: Tuple[np.ndarray, ...], fit: LineFit, scored: Optional[Tuple] = None
             ) -> Tuple[Optional[LineFit], Optional[Tuple]]:
     """One split/drop move, chosen by cost: split the line whose two-way split saves the most,
     drop the line whose points cost the least extra on their neighbouring lines. None unless
     the split saves at least _TRY of what the drop costs and the refitted lines cut the
     clipped cost by 1 - _KEEP (a merged laser pair plus a split laser: 13-40 % on KITTI).
-    Also returns ``_cost(xyz, fit)`` of the fit it started from (None for a single line)."""
+    ``scored``: ``_cost(xyz, fit)``, if already computed. Also returns the ``_cost`` of the
+    fit it returns (the moved one, else ``fit``; None for a single line)."""
     a, b, u_ref = fit.intercepts, fit.slopes, fit.u_ref
-    K, clip = a.size, _CLIP * fit.gap
+    K = a.size
     if K < 2:
         return None, None
-    scored = _cost(xyz, fit)
+    scored, clip, c1 = _clipped_cost(xyz, fit, scored)
     u, lab, res = scored
-    c1 = np.minimum(np.abs(res), clip)
     # two-way split of every line at once: 2-means on the residuals, started at their sign
     thr = np.zeros(K)
     for _ in range(3):
@@ -437,10 +495,51 @@ def _repair(xyz: Tuple[np.ndarray, ...], fit: LineFit
     drop = int(np.argmin(loss))
     if not gain[split_line] > _TRY * loss[drop] or n_hi[split_line] == 0 or n_lo[split_line] == 0:
         return None, scored
-    a2, b2 = a.copy(), b.copy()
+    a2, b2, prior2 = a.copy(), b.copy(), fit.prior.copy()
     a2[split_line] = a[split_line] + m_lo[split_line]
     a2[drop], b2[drop] = a[split_line] + m_hi[split_line], b[split_line]
-    trial = _refine(xyz, fit._replace(intercepts=a2, slopes=b2), n_iter=3)
-    if np.minimum(np.abs(_cost(xyz, trial)[2]), clip).sum() < _KEEP * c1.sum():
-        return trial, None
+    prior2[drop] = fit.prior[split_line]
+    return _kept(xyz, fit._replace(intercepts=a2, slopes=b2, prior=prior2), c1.sum(), clip,
+                 scored)
+
+
+def _kept(xyz: Tuple[np.ndarray, ...], moved: LineFit, cost: float, clip: float,
+          scored: Tuple) -> Tuple[Optional[LineFit], Tuple]:
+    """A move's lines refitted, and their ``_cost``, when they cut the clipped ``cost`` of
+    the fit they came from by 1 - _KEEP; else (None, ``scored``: that fit's ``_cost``)."""
+    trial = _refine(xyz, moved, n_iter=3)
+    trial_scored = _cost(xyz, trial)
+    if np.minimum(np.abs(trial_scored[2]), clip).sum() < _KEEP * cost:
+        return trial, trial_scored
     return None, scored
+
+
+def _reslope(xyz: Tuple[np.ndarray, ...], fit: LineFit, scored: Optional[Tuple] = None
+             ) -> Tuple[Optional[LineFit], Optional[Tuple]]:
+    """Lines fitted with a wrong slope re-sloped from their well-fitted neighbours, refitted,
+    and kept when that cuts the clipped cost by 1 - _KEEP (returns as ``_repair``).
+
+    A group of lasers seen at two ranges only (a wall far away, parked cars near) can settle
+    with one common wrong slope, each line through laser k far away and laser k + 1 near
+    (an alias): moving one line alone costs more, so the refinement stays there. Its lines'
+    points cost far more than the median line's (those between the two ranges lie between
+    lines): each such line takes the slope interpolated (in height order) between the nearest
+    lines below and above that fit well, keeping its height where its points are."""
+    a, b = fit.intercepts, fit.slopes
+    K = a.size
+    if K < 3:
+        return None, scored
+    scored, clip, c1 = _clipped_cost(xyz, fit, scored)
+    u, lab, res = scored
+    n = np.maximum(np.bincount(lab, minlength=K), 1)
+    per_point = np.bincount(lab, c1, K) / n
+    bad = per_point > _ALIAS * np.median(per_point) + _ALIAS_FLOOR * fit.gap
+    if not bad.any() or bad.all():
+        return None, scored  # the usual case: every line fits its points
+    order = np.argsort(a + b * fit.u_ref)
+    target = np.empty(K)
+    target[order] = _between(b[order], ~bad[order])
+    b2 = np.where(bad, target, b)
+    u_mean = np.bincount(lab, u, K) / n
+    a2 = a + (b - b2) * u_mean  # the same height where the line's points are
+    return _kept(xyz, fit._replace(intercepts=a2, slopes=b2), c1.sum(), clip, scored)
