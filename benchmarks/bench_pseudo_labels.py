@@ -1,7 +1,9 @@
 """How good a self-training run's pseudo labels are, against labels the run never read: the
-precision of the positive and the ignored boxes, and what became of each labelled car (a
-positive, only an ignored box, or nothing: then every anchor on it is trained as background).
-ST3D assumes a detector that finds most cars; a weak one teaches its misses as background.
+precision of the positive and the ignored boxes, what became of each labelled car (a positive,
+only an ignored box, or nothing: then every anchor on it is trained as background), and how well
+the positives that hit a car locate it (3-D IoU with that car, the share at KITTI's 0.7, heading
+and size errors). ST3D assumes a detector that finds most cars; a weak one teaches its misses as
+background, and a positive below 0.7 teaches a box that the metric scores as a miss.
 
 Reads a pseudo-label bank (``.../ps_label/ps_label_e<N>.npz``, written by every self-training
 step) and the KITTI label and calib folders of the frames it covers (for a pseudo target such
@@ -25,7 +27,7 @@ import torch
 
 from st3d_plugin.eval.kitti import DIFFICULTIES, MAX_OCCLUSION, MAX_TRUNCATION, MIN_HEIGHT
 from st3d_plugin.formats.kitti import boxes_camera_to_lidar, read_calib, read_label
-from st3d_plugin.ops.iou import boxes_bev_iou
+from st3d_plugin.ops.iou import boxes_bev_iou, paired_boxes_iou3d
 from st3d_plugin.selftrain.pseudo_labels import PseudoLabelBank
 
 
@@ -46,6 +48,31 @@ def car_boxes(root: Path, frame_id: str, class_name: str) -> tuple[np.ndarray, n
                                  label["rotation_y"][keep], calib), moderate
 
 
+def _localisation(boxes: np.ndarray, cars: np.ndarray, hits: np.ndarray) -> np.ndarray:
+    """Each positive that hits a car against its best car (highest BEV IoU among its hits):
+    (3-D IoU, heading error in [0, pi], length, width, height and centre-z errors)."""
+    boxes = boxes[hits.any(axis=1)]
+    bev = boxes_bev_iou(torch.from_numpy(boxes[:, :7]).double(),
+                        torch.from_numpy(cars).double()).numpy()
+    best = cars[bev.argmax(axis=1)]
+    iou3d = paired_boxes_iou3d(torch.from_numpy(boxes[:, :7]).double(),
+                               torch.from_numpy(best).double()).numpy()
+    turn = np.abs((boxes[:, 6] - best[:, 6] + np.pi) % (2 * np.pi) - np.pi)
+    size = boxes[:, 3:6] - best[:, 3:6]
+    return np.column_stack([iou3d, turn, size, boxes[:, 2] - best[:, 2]])
+
+
+def _quality_summary(rows: np.ndarray) -> dict:
+    if not len(rows):
+        return {"positives": 0}
+    p10_p90 = lambda v: [float(np.percentile(v, 10)), float(np.percentile(v, 90))]  # noqa: E731
+    return {"positives": len(rows), "iou3d_median": float(np.median(rows[:, 0])),
+            "iou3d_at_0.7": float((rows[:, 0] >= 0.7).mean()),
+            "flipped": float((rows[:, 1] > np.pi / 2).mean()),
+            "length_m": p10_p90(rows[:, 2]), "width_m": p10_p90(rows[:, 3]),
+            "height_m": p10_p90(rows[:, 4]), "z_median_m": float(np.median(rows[:, 5]))}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -58,6 +85,7 @@ def main() -> None:
     totals = dict.fromkeys(("positive", "positive_hit", "ignored", "ignored_hit"), 0)
     fates = {group: dict.fromkeys(("cars", "positive", "ignored_only"), 0)
              for group in ("all", "moderate")}
+    located = []  # per positive that hits a car: (3-D IoU, heading error, dl, dw, dh, dz)
     for frame_id in sorted(bank.frames):
         boxes = bank[frame_id].boxes
         cars, moderate = car_boxes(args.root, frame_id, args.class_name)
@@ -70,6 +98,8 @@ def main() -> None:
         totals["ignored"] += int(ignored.sum())
         totals["positive_hit"] += int(hits[positive].any(axis=1).sum())
         totals["ignored_hit"] += int(hits[ignored].any(axis=1).sum())
+        if hits[positive].any():
+            located.append(_localisation(boxes[positive], cars, hits[positive]))
         as_positive = hits[positive].any(axis=0)
         only_ignored = hits[ignored].any(axis=0) & ~as_positive
         for group, mask in (("all", np.ones(len(cars), bool)), ("moderate", moderate)):
@@ -91,8 +121,16 @@ def main() -> None:
               f"{shares[group]['positive']:.2f} a positive, "
               f"{shares[group]['only_ignored']:.2f} only ignored, "
               f"{shares[group]['background']:.2f} background (no pseudo box)")
+    quality = _quality_summary(np.concatenate(located) if located else np.zeros((0, 6)))
+    if quality["positives"]:
+        print(f"{quality['positives']} positives on a car: 3-D IoU median "
+              f"{quality['iou3d_median']:.3f}, {quality['iou3d_at_0.7']:.2f} at >= 0.7; "
+              f"heading flipped (> 90 deg) {quality['flipped']:.2f}; length / width / height "
+              "error p10 / p90 " + ", ".join(f"{quality[k][0]:+.2f} / {quality[k][1]:+.2f} m"
+                                             for k in ("length_m", "width_m", "height_m"))
+              + f"; centre z error median {quality['z_median_m']:+.3f} m")
     print(json.dumps({"totals": totals, "precision": precision, "cars": fates,
-                      "shares": shares}))
+                      "shares": shares, "localisation": quality}))
 
 
 if __name__ == "__main__":

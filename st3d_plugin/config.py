@@ -98,6 +98,8 @@ def _parse_value(text: str, current: Any, key: str) -> Any:
         return int(value)
     if isinstance(current, (list, tuple)) and isinstance(value, (list, tuple)):
         return list(value)
+    if isinstance(current, Mapping) and isinstance(value, Mapping):
+        return EasyDict(value)  # a whole section: its keys are checked where it is read
     if type(current) is not type(value) and not isinstance(value, type(current)):
         raise InputError(
             f"--set {key}={text!r}: expected {type(current).__name__} like the current "

@@ -42,6 +42,8 @@ def test_set_overrides_are_typed(tmp_path):
     assert cfg.OPT.LR == 3.0 and isinstance(cfg.OPT.LR, float)
     assert cfg.OPT.EPOCHS == 20 and isinstance(cfg.OPT.EPOCHS, int)
     assert cfg.OPT.NAME == "sgd" and cfg.OPT.FLAG is False and cfg.OPT.R == [2, 3]
+    apply_overrides(cfg, ["OPT", "{LR: 0.5, NAME: sgd}"])  # a whole section, as an EasyDict
+    assert cfg.OPT == {"LR": 0.5, "NAME": "sgd"} and cfg.OPT.LR == 0.5
 
 
 @pytest.mark.parametrize("pairs, message", [

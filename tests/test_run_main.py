@@ -98,6 +98,13 @@ def test_step_configs_point_every_row_at_the_same_target(tmp_path):
     assert step_config(SETTINGS["kitti_32s"], "st3d", data, tuned).OPTIMIZATION.LR == 0.003
     cross = step_config(SETTINGS["cross"], "ld", _data(tmp_path, cross=True), preset)
     assert cross.LIDAR_DISTILL.TARGET_DATA_PATH == str(tmp_path / "target")
+    # self-training after LD mixes in the scans of LD's last stage, whatever the setting
+    assert st3d.SELF_TRAIN.SRC.USE_DATA and st3d.SELF_TRAIN.SRC.get("PSEUDO_BEAMS") is None
+    after_ld = step_config(SETTINGS["kitti_32s"], "ld_st3d", data, preset)
+    assert after_ld.SELF_TRAIN.SRC.PSEUDO_BEAMS.MODE == "32*"
+    cross_after_ld = step_config(SETTINGS["cross"], "ld_st3d", _data(tmp_path, cross=True), preset)
+    assert (cross_after_ld.SELF_TRAIN.SRC.PSEUDO_BEAMS.SOURCE_PROFILE,
+            cross_after_ld.SELF_TRAIN.SRC.PSEUDO_BEAMS.MODE) == ("waymo_top", "16*")
     assert cross.DATA_CONFIG_TAR.DATA_PATH == str(tmp_path / "target")
     assert cross.DATA_CONFIG.DATA_PATH == str(tmp_path / "source")
 
@@ -227,7 +234,7 @@ def test_claims_table_and_report(tmp_path):
 def test_tiny_run_end_to_end_then_resumed_without_training(tmp_path, tiny_sim_data,
                                                            monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
-    command = ["run", "--preset", "tiny", "--output", str(tmp_path / "out"), "--data-dir",
+    command = ["run", "--preset", "tiny", "--output", "out", "--data-dir",  # relative: below
                str(tiny_sim_data), "--workers", "0", "--quiet"]
     assert main(command) == 0
     first = capsys.readouterr().out
@@ -259,7 +266,8 @@ def test_tiny_run_end_to_end_then_resumed_without_training(tmp_path, tiny_sim_da
     def no_training(*args, **kwargs):
         raise AssertionError("a finished step was computed again")
 
-    real = {name: getattr(steps_module, name) for name in ("train_student", "evaluate_on_target")}
+    real = {name: getattr(steps_module, name)
+            for name in ("train_student", "evaluate_on_target", "self_train")}
     for name in ("train_detector", "train_student", "self_train", "get_method",
                  "evaluate_on_target"):
         monkeypatch.setattr(steps_module, name, no_training)
@@ -270,7 +278,7 @@ def test_tiny_run_end_to_end_then_resumed_without_training(tmp_path, tiny_sim_da
 
     # a longer oracle re-runs the oracle alone, in a new folder, and says why
     old_oracle = (seed_dir / "oracle").resolve()
-    for name, function in real.items():  # the oracle trains and is scored again
+    for name, function in real.items():  # the oracle trains and is scored again (ST3D below)
         monkeypatch.setattr(steps_module, name, function)
     changed = replace(load_run_preset("tiny"), epochs={
         "SOURCE": 1, "LD_STAGE": 1, "SELF_TRAIN": 1, "ORACLE": 2})
@@ -282,6 +290,20 @@ def test_tiny_run_end_to_end_then_resumed_without_training(tmp_path, tiny_sim_da
     assert "oracle (target labels): train with the 16* pseudo target's labels" in log
     assert "changed since the earlier result: config.OPTIMIZATION.NUM_EPOCHS: 1 -> 2" in log
     assert (seed_dir / "oracle").resolve() != old_oracle and (old_oracle / "result.json").is_file()
+
+    # checkpoints are recorded relative to the output folder, so a run started elsewhere finds
+    # them: a longer ST3D, run from another folder, starts from the recorded source model
+    assert json.loads((seed_dir / "source" / "result.json").read_text())["checkpoint"] \
+        .startswith("steps/source-")
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)
+    longer = with_options(replace(load_run_preset("tiny"), epochs={
+        "SOURCE": 1, "LD_STAGE": 1, "SELF_TRAIN": 2, "ORACLE": 1}), methods=["st3d"])
+    lines = []
+    run_preset(longer, Path("..") / "out", tiny_sim_data, workers=0, progress=False,
+               announce=lines.append)
+    assert "ST3D: self-train from the source model" in "\n".join(lines)
 
 
 def test_a_pretraining_method_of_the_registry_joins_the_ladder(tmp_path, tiny_sim_data,

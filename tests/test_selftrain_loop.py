@@ -10,8 +10,11 @@ from conftest import link_sim_data
 
 from st3d_plugin.cli.main import main
 from st3d_plugin.config import load_config
+from st3d_plugin.distill.progressive import plan_from_config, resolve_ld_config
 from st3d_plugin.errors import InputError
 from st3d_plugin.pretrain import available_methods
+from st3d_plugin.data.paired import MiddleDomainDataset
+from st3d_plugin.selftrain import loop
 from st3d_plugin.selftrain.loop import resolve_self_train_config
 from st3d_plugin.selftrain.pseudo_labels import PseudoLabelBank
 from st3d_plugin.selftrain.target_dataset import split_target_config
@@ -34,6 +37,17 @@ def test_missing_keys_behave_as_in_st3d_and_bad_ones_are_named():
         resolve_self_train_config({**MINIMAL, "NEG_THRESH": [0.7]})
     with pytest.raises(InputError, match="MEMORY_ENSEMBLE.NAME='vote' should be one of"):
         resolve_self_train_config({**MINIMAL, "MEMORY_ENSEMBLE": {"NAME": "vote"}})
+    thin = {"SOURCE_PROFILE": "kitti_hdl64e", "MODE": "16*"}
+    with pytest.raises(InputError, match="SRC.PSEUDO_BEAMS thins the source batches of "
+                                         "SRC.USE_DATA, which is False"):
+        resolve_self_train_config({**MINIMAL, "SRC": {"PSEUDO_BEAMS": thin}})
+    with pytest.raises(InputError, match="SELF_TRAIN.SRC.PSEUDO_BEAMS=.* should be a mapping "
+                                         "with SOURCE_PROFILE and MODE"):
+        resolve_self_train_config({**MINIMAL, "SRC": {"USE_DATA": True,
+                                                      "PSEUDO_BEAMS": {"MODE": "16*"}}})
+    with pytest.raises(InputError, match="SELF_TRAIN.SRC.PSEUDO_BEAMS.BEAM_LABELS"):
+        resolve_self_train_config({**MINIMAL, "SRC": {"USE_DATA": True, "PSEUDO_BEAMS": {
+            **thin, "BEAM_LABELS": "astrology"}}})
 
 
 @pytest.mark.parametrize("path", sorted(p for p in CONFIGS.glob("*.yaml") if p.name not in
@@ -47,6 +61,13 @@ def test_every_st3d_config_names_its_pretraining_and_a_valid_target(path):
     if path.stem.endswith("st3d"):
         st = resolve_self_train_config(cfg.SELF_TRAIN)
         assert st.SCORE_THRESH == [0.6] and st.MEMORY_ENSEMBLE.MEMORY_VOTING.RM_THRESH == 3
+        assert st.SRC.USE_DATA and st.SRC.USE_GRAD  # labelled source batches in every step
+        if cfg.PRETRAIN_METHOD == "lidar_distill":  # after LD: the scans of its last stage
+            ld = resolve_ld_config(cfg.LIDAR_DISTILL)
+            assert (st.SRC.PSEUDO_BEAMS.SOURCE_PROFILE, st.SRC.PSEUDO_BEAMS.MODE) == \
+                (ld.SOURCE_PROFILE, plan_from_config(ld)[1][-1].name)
+        else:
+            assert st.SRC.PSEUDO_BEAMS is None
     else:
         assert "SELF_TRAIN" not in cfg
 
@@ -102,3 +123,25 @@ def test_st3d_end_to_end_on_the_tiny_preset_and_resume(workdir, monkeypatch, cap
     assert main(other) == 2
     assert "config.SELF_TRAIN.SCORE_THRESH: [0.05] -> [0.3]" in capsys.readouterr().err
     assert {p.name: p.stat().st_mtime_ns for p in (st / "ps_label").iterdir()} == stamps
+
+
+def test_source_batches_can_be_the_last_ld_stages_scans(workdir, monkeypatch):
+    """SRC.PSEUDO_BEAMS: each step's labelled source batch is the source frame thinned to the
+    given stage (for LD + ST3D, the scans the student last trained on)."""
+    seen = []
+
+    class Spy(loop.SourceMixHook):
+        def __init__(self, loader, *args) -> None:
+            super().__init__(loader, *args)
+            seen.append(loader.dataset)
+
+    monkeypatch.setattr(loop, "SourceMixHook", Spy)
+    monkeypatch.chdir(workdir)
+    thin = '{"SOURCE_PROFILE": "kitti_hdl64e", "MODE": "16*", "BEAM_LABELS": "ring"}'
+    assert main(tiny_st3d_command("thinned_source", "SELF_TRAIN.SRC.PSEUDO_BEAMS", thin,
+                                  "SELF_TRAIN.SCORE_THRESH", "[0.05]", "SELF_TRAIN.NEG_THRESH",
+                                  "[0.01]", "SELF_TRAIN.OPTIMIZATION.NUM_EPOCHS", "1")) == 0
+    (dataset,) = seen
+    assert isinstance(dataset, MiddleDomainDataset) and dataset.stage.name == "16*"
+    thinned, full = dataset[0]["points"], dataset.base[0]["points"]
+    assert 0 < len(thinned) < len(full) / 4  # a quarter of the beams, every second point

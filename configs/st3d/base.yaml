@@ -39,7 +39,11 @@ DATA_CONFIG_TAR:
     DATA_PATH: data/sim/kitti_like/default/source
     PSEUDO_BEAMS: {SOURCE_PROFILE: kitti_hdl64e, MODE: '16*', BEAM_LABELS: ring}
     DATA_AUGMENTOR:
-        DISABLE_AUG_LIST: []
+        # object-level ops off on the target, as ST3D's own Waymo -> nuScenes config has them
+        # (its da_nuscenes_dataset.yaml): they move the points inside each pseudo box, and a
+        # pseudo box off by decimetres leaves part of its car behind (docs/self_training.md,
+        # "What keeps self-training from undoing the student")
+        DISABLE_AUG_LIST: ['random_object_scaling', 'random_object_rotation']
         AUG_CONFIG_LIST:          # ST3D's target list; flips along x only (front-view data)
             - NAME: random_object_scaling
               SCALE_UNIFORM_NOISE: [0.95, 1.05]

@@ -38,7 +38,11 @@ DATA_CONFIG_TAR:
     _BASE_CONFIG_: ../dataset_configs/sim_kitti.yaml
     DATA_PATH: data/sim/waymo_to_nuscenes/default/target
     DATA_AUGMENTOR:
-        DISABLE_AUG_LIST: []
+        # object-level ops off on the target, as ST3D's own Waymo -> nuScenes config has them
+        # (its da_nuscenes_dataset.yaml): they move the points inside each pseudo box, and a
+        # pseudo box off by decimetres leaves part of its car behind (docs/self_training.md,
+        # "What keeps self-training from undoing the student")
+        DISABLE_AUG_LIST: ['random_object_scaling', 'random_object_rotation']
         AUG_CONFIG_LIST:
             - NAME: random_object_scaling
               SCALE_UNIFORM_NOISE: [0.95, 1.05]

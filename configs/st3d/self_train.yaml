@@ -10,6 +10,7 @@ SRC:
     USE_DATA: False
     USE_GRAD: False
     LOSS_WEIGHT: 1.0
+    PSEUDO_BEAMS: null        # ours: the source batches thinned to a stage ({SOURCE_PROFILE, MODE, BEAM_LABELS})
 TAR:
     USE_DATA: True
     LOSS_WEIGHT: 1.0

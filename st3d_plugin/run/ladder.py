@@ -158,10 +158,23 @@ class SettingRun:
                 stored = dict(spec.compute(self, cfg, out_dir, checkpoints))
             stored["wall_s"] = round(time.monotonic() - start, 1)
             stored["cpu_s"] = round(_cpu_s() - cpu, 1)
+            if "checkpoint" in stored:  # stored relative to OUTPUT: found from any folder
+                stored["checkpoint"] = os.path.relpath(stored["checkpoint"], self.run.output)
             atomic_write_text(path, json.dumps(stored, indent=2, sort_keys=True) + "\n")
         _link(self.root / step, out_dir)
+        if "checkpoint" in stored:
+            stored = {**stored, "checkpoint": self._on_disk(stored["checkpoint"])}
         self.results[step] = stored
         return stored
+
+    def _on_disk(self, recorded: str) -> str:
+        """A result's checkpoint: relative to OUTPUT; results written before that was so hold
+        it relative to the folder their run started in, which is tried when OUTPUT lacks it."""
+        path = Path(recorded)
+        if path.is_absolute():
+            return recorded
+        under_output = self.run.output / path
+        return str(under_output if under_output.exists() or not path.exists() else path)
 
 
 def _replace_strings(node: Any, table: Mapping[str, str]) -> Any:

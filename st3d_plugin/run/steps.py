@@ -76,7 +76,14 @@ def step_config(setting: Setting, step: str, data: Data, preset: RunPreset) -> A
     for name in ((base,) if base else ()) + (step,):
         values.update(preset.step_overrides.get(name, {}))
     pairs = [text for key, value in values.items() for text in (key, json.dumps(value))]
-    return apply_overrides(cfg, pairs)
+    cfg = apply_overrides(cfg, pairs)
+    source_scans = cfg.get("SELF_TRAIN", {}).get("SRC", {}).get("PSEUDO_BEAMS")
+    if source_scans is not None and "LIDAR_DISTILL" in cfg:
+        # self-training after LD mixes in the scans of LD's last stage, whatever the target
+        ld = resolve_ld_config(cfg.LIDAR_DISTILL)
+        source_scans.SOURCE_PROFILE = ld.SOURCE_PROFILE
+        source_scans.MODE = plan_from_config(ld)[1][-1].name
+    return cfg
 
 
 def ap_row(results: Mapping[str, Any], class_name: str) -> Dict[str, float]:

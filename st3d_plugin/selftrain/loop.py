@@ -37,7 +37,7 @@ from st3d_plugin.selftrain.calibration import calibrate_bands
 from st3d_plugin.selftrain.hooks import CurriculumHook, PseudoLabelHook, SourceMixHook
 from st3d_plugin.selftrain.memory_ensemble import ENSEMBLES
 from st3d_plugin.selftrain.pseudo_labels import update_epochs
-from st3d_plugin.selftrain.target_dataset import build_target
+from st3d_plugin.selftrain.target_dataset import build_target, low_beam_view, parse_pseudo_beams
 
 LOGGER = logging.getLogger(__name__)
 # what self-training reads (the source split for calibration and SRC mixing included)
@@ -63,6 +63,10 @@ SELF_TRAIN_KEYS: Dict[str, Any] = {
         "USE_DATA": (False, is_bool, "a bool"),
         "USE_GRAD": (False, is_bool, "a bool"),
         "LOSS_WEIGHT": (1.0, lambda v: is_number(v, 0), "a number >= 0"),
+        # the source scans thinned as DATA_CONFIG_TAR.PSEUDO_BEAMS thins a pseudo target: after
+        # LiDAR Distillation, the scans of its last stage, which the student last trained on
+        "PSEUDO_BEAMS": (None, lambda v: v is None or isinstance(v, Mapping),
+                         "None or a mapping {SOURCE_PROFILE, MODE, BEAM_LABELS}"),
     },
     "TAR": {
         "USE_DATA": (True, lambda v: v is True, "True (self-training trains on the target)"),
@@ -119,6 +123,11 @@ def resolve_self_train_config(block: Any) -> EasyDict:
     if voting.IGNORE_THRESH > voting.RM_THRESH:
         raise InputError(f"MEMORY_VOTING.IGNORE_THRESH={voting.IGNORE_THRESH} should be <= "
                          f"RM_THRESH={voting.RM_THRESH}")
+    if st.SRC.PSEUDO_BEAMS is not None:
+        if not st.SRC.USE_DATA:
+            raise InputError("SELF_TRAIN.SRC.PSEUDO_BEAMS thins the source batches of "
+                             "SRC.USE_DATA, which is False: set SRC.USE_DATA True or drop it")
+        parse_pseudo_beams(st.SRC.PSEUDO_BEAMS, "SELF_TRAIN.SRC.PSEUDO_BEAMS")  # fail early
     return st
 
 
@@ -216,9 +225,13 @@ def self_train(cfg: Mapping[str, Any], pretrained_ckpt: Optional[PathLike], outp
     if st.SRC.USE_DATA:
         if "DATA_CONFIG" not in cfg:
             raise InputError("SELF_TRAIN.SRC.USE_DATA needs the source's DATA_CONFIG")
-        _, source_loader, _ = build_dataloader(cfg["DATA_CONFIG"], class_names, per_process,
-                                               training=True, workers=workers,
-                                               dist=context.distributed, seed=seed)
+        source, source_loader, _ = build_dataloader(cfg["DATA_CONFIG"], class_names,
+                                                    per_process, training=True, workers=workers,
+                                                    dist=context.distributed, seed=seed)
+        if st.SRC.PSEUDO_BEAMS is not None:
+            stage, beam_labels = parse_pseudo_beams(st.SRC.PSEUDO_BEAMS,
+                                                    "SELF_TRAIN.SRC.PSEUDO_BEAMS")
+            source_loader = low_beam_view(source_loader, source, stage, beam_labels, seed)
         hooks.append(SourceMixHook(source_loader, st.SRC.LOSS_WEIGHT, st.SRC.USE_GRAD, seed))
     trainer = build_trainer(model, target.train, optim_cfg, epochs, output_dir, options,
                             hooks=hooks, model_loss_weight=st.TAR.LOSS_WEIGHT)

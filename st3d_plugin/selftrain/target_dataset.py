@@ -32,7 +32,6 @@ from st3d_plugin.errors import InputError
 from st3d_plugin.selftrain.pseudo_labels import PseudoLabelBank
 
 PSEUDO_BEAMS_KEYS = ("SOURCE_PROFILE", "MODE", "BEAM_LABELS")
-PSEUDO_BEAM_LABELS = "DATA_CONFIG_TAR.PSEUDO_BEAMS.BEAM_LABELS"
 
 
 class PseudoLabelSource:
@@ -60,6 +59,17 @@ class TargetData:
     test: DataLoader
 
 
+def parse_pseudo_beams(block: Any, where: str) -> Tuple[Stage, BeamLabelSource]:
+    """The stage and beam labels of a ``PSEUDO_BEAMS`` block (``where`` names it in errors)."""
+    if not isinstance(block, Mapping) or set(block) - set(PSEUDO_BEAMS_KEYS) or \
+            not {"SOURCE_PROFILE", "MODE"} <= set(block):
+        raise InputError(f"{where}={block!r} should be a mapping with SOURCE_PROFILE and MODE "
+                         "(and optional BEAM_LABELS)")
+    stage = parse_mode(str(block["MODE"]), load_profile(block["SOURCE_PROFILE"]).beams)
+    return stage, BeamLabelSource.parse(block.get("BEAM_LABELS", DEFAULT_BEAM_LABELS),
+                                        f"{where}.BEAM_LABELS")
+
+
 def split_target_config(data_cfg_tar: Mapping[str, Any]
                         ) -> Tuple[dict, Optional[Stage], Optional[BeamLabelSource]]:
     """(the KittiDataset config, the PSEUDO_BEAMS stage and its beam labels, or None, None)."""
@@ -67,17 +77,12 @@ def split_target_config(data_cfg_tar: Mapping[str, Any]
     block = cfg.pop("PSEUDO_BEAMS", None)
     if block is None:
         return cfg, None, None
-    if not isinstance(block, Mapping) or set(block) - set(PSEUDO_BEAMS_KEYS) or \
-            not {"SOURCE_PROFILE", "MODE"} <= set(block):
-        raise InputError(f"DATA_CONFIG_TAR.PSEUDO_BEAMS={block!r} should be a mapping with "
-                         f"SOURCE_PROFILE and MODE (and optional BEAM_LABELS)")
-    stage = parse_mode(str(block["MODE"]), load_profile(block["SOURCE_PROFILE"]).beams)
-    return cfg, stage, BeamLabelSource.parse(block.get("BEAM_LABELS", DEFAULT_BEAM_LABELS),
-                                             PSEUDO_BEAM_LABELS)
+    return (cfg, *parse_pseudo_beams(block, "DATA_CONFIG_TAR.PSEUDO_BEAMS"))
 
 
-def _view(loader: DataLoader, dataset: KittiDataset, stage: Optional[Stage],
-          beam_labels: Optional[BeamLabelSource], seed: int) -> DataLoader:
+def low_beam_view(loader: DataLoader, dataset: KittiDataset, stage: Optional[Stage],
+                  beam_labels: Optional[BeamLabelSource], seed: int) -> DataLoader:
+    """``loader`` over ``dataset`` with each scan thinned to ``stage`` (as is without one)."""
     if stage is None:
         return loader
     return paired_loader(loader, MiddleDomainDataset(dataset, stage, beam_labels=beam_labels,
@@ -96,6 +101,6 @@ def build_target(data_cfg_tar: Mapping[str, Any], class_names: Sequence[str], ba
                                              where="DATA_CONFIG_TAR")
     evaluated, test, _ = build_dataloader(cfg, class_names, batch_size, training=False,
                                           workers=workers, seed=seed, where="DATA_CONFIG_TAR")
-    return TargetData(labelled, _view(train, labelled, stage, beam_labels, seed),
-                      _view(label, unaugmented, stage, beam_labels, seed),
-                      _view(test, evaluated, stage, beam_labels, seed))
+    return TargetData(labelled, low_beam_view(train, labelled, stage, beam_labels, seed),
+                      low_beam_view(label, unaugmented, stage, beam_labels, seed),
+                      low_beam_view(test, evaluated, stage, beam_labels, seed))
