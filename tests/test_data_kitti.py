@@ -213,13 +213,18 @@ def shipped_dataset_configs():
 def test_every_shipped_dataset_config_validates(layout):
     configs = shipped_dataset_configs()
     assert len(configs) >= 30 and any("DATA_CONFIG_TAR" in w for w, _, _ in configs)
-    used = set()
+    used, listed = set(), set()
     for where, cfg, names in configs:
         for training in (True, False):
             dataset = KittiDataset(cfg, names, training, root_path=layout, where=where)
             used.update(op["NAME"] for op in dataset.augmentor.ops)
-    assert used == {"random_world_flip", "random_world_rotation", "random_world_scaling",
-                    "random_object_scaling", "random_object_rotation", "normalize_object_size"}
+        listed.update(op["NAME"] for op in cfg.get("DATA_AUGMENTOR", {}).get("AUG_CONFIG_LIST", []))
+    world = {"random_world_flip", "random_world_rotation", "random_world_scaling"}
+    objects = {"random_object_scaling", "random_object_rotation"}
+    assert used == world | {"normalize_object_size"}
+    # the self-training targets list ST3D's object-level ops but disable them
+    # (DISABLE_AUG_LIST, as ST3D's Waymo -> nuScenes config does; docs/self_training.md)
+    assert objects <= listed - used
 
 
 def test_predictions_to_annotations_round_trip(tmp_path, layout):
