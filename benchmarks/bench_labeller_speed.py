@@ -42,6 +42,9 @@ from threadpoolctl import threadpool_limits
 from st3d_plugin.beams.labelling import KMeansBeams, label_beams
 from st3d_plugin.beams.pointio import read_points
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_label_one_sweep import times_ms  # noqa: E402  (one timing loop for both)
+
 REALDATA = Path(__file__).resolve().parents[2] / "shared" / "realdata"
 FRAMES = 45
 COLD_TARGET_MS = 10.0
@@ -111,12 +114,7 @@ def cold_ms(sweeps: list, repeats: int) -> list:
     """(median, min) ms of ``label_beams(points, 64)`` per sweep."""
     out = []
     for pts in sweeps:
-        label_beams(pts, 64)  # warm-up
-        times = []
-        for _ in range(repeats):
-            start = time.perf_counter()
-            label_beams(pts, 64)
-            times.append(1e3 * (time.perf_counter() - start))
+        times = times_ms(lambda: label_beams(pts, 64), repeats)  # noqa: B023 (called at once)
         out.append((statistics.median(times), min(times)))
     return out
 

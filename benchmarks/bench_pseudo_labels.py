@@ -48,13 +48,13 @@ def car_boxes(root: Path, frame_id: str, class_name: str) -> tuple[np.ndarray, n
                                  label["rotation_y"][keep], calib), moderate
 
 
-def _localisation(boxes: np.ndarray, cars: np.ndarray, hits: np.ndarray) -> np.ndarray:
-    """Each positive that hits a car against its best car (highest BEV IoU among its hits):
-    (3-D IoU, heading error in [0, pi], length, width, height and centre-z errors)."""
-    boxes = boxes[hits.any(axis=1)]
-    bev = boxes_bev_iou(torch.from_numpy(boxes[:, :7]).double(),
-                        torch.from_numpy(cars).double()).numpy()
-    best = cars[bev.argmax(axis=1)]
+def _localisation(boxes: np.ndarray, cars: np.ndarray, bev: np.ndarray, hit_iou: float
+                  ) -> np.ndarray:
+    """Each positive that hits a car (its (P, M) BEV IoU ``bev`` with the cars reaching
+    ``hit_iou``) against its best car (highest BEV IoU): (3-D IoU, heading error in [0, pi],
+    length, width, height and centre-z errors)."""
+    hit = (bev >= hit_iou).any(axis=1)
+    boxes, best = boxes[hit], cars[bev[hit].argmax(axis=1)]
     iou3d = paired_boxes_iou3d(torch.from_numpy(boxes[:, :7]).double(),
                                torch.from_numpy(best).double()).numpy()
     turn = np.abs((boxes[:, 6] - best[:, 6] + np.pi) % (2 * np.pi) - np.pi)
@@ -65,7 +65,9 @@ def _localisation(boxes: np.ndarray, cars: np.ndarray, hits: np.ndarray) -> np.n
 def _quality_summary(rows: np.ndarray) -> dict:
     if not len(rows):
         return {"positives": 0}
-    p10_p90 = lambda v: [float(np.percentile(v, 10)), float(np.percentile(v, 90))]  # noqa: E731
+    def p10_p90(values: np.ndarray) -> list:
+        return [float(np.percentile(values, 10)), float(np.percentile(values, 90))]
+
     return {"positives": len(rows), "iou3d_median": float(np.median(rows[:, 0])),
             "iou3d_at_0.7": float((rows[:, 0] >= 0.7).mean()),
             "flipped": float((rows[:, 1] > np.pi / 2).mean()),
@@ -90,16 +92,17 @@ def main() -> None:
         boxes = bank[frame_id].boxes
         cars, moderate = car_boxes(args.root, frame_id, args.class_name)
         positive, ignored = boxes[:, 7] > 0, boxes[:, 7] < 0
-        hits = np.zeros((len(boxes), len(cars)), bool)
+        bev = np.zeros((len(boxes), len(cars)))
         if len(cars) and len(boxes):
-            hits = boxes_bev_iou(torch.from_numpy(boxes[:, :7]).double(),
-                                 torch.from_numpy(cars).double()).numpy() >= args.iou
+            bev = boxes_bev_iou(torch.from_numpy(boxes[:, :7]).double(),
+                                torch.from_numpy(cars).double()).numpy()
+        hits = bev >= args.iou
         totals["positive"] += int(positive.sum())
         totals["ignored"] += int(ignored.sum())
         totals["positive_hit"] += int(hits[positive].any(axis=1).sum())
         totals["ignored_hit"] += int(hits[ignored].any(axis=1).sum())
         if hits[positive].any():
-            located.append(_localisation(boxes[positive], cars, hits[positive]))
+            located.append(_localisation(boxes[positive], cars, bev[positive], args.iou))
         as_positive = hits[positive].any(axis=0)
         only_ignored = hits[ignored].any(axis=0) & ~as_positive
         for group, mask in (("all", np.ones(len(cars), bool)), ("moderate", moderate)):

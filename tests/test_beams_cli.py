@@ -176,6 +176,14 @@ def test_bad_arguments_exit_2(capsys, scans, tmp_path, argv, message):
     assert not (tmp_path / "o" / "000000.bin").exists() and not (tmp_path / "l.npy").exists()
 
 
+def _last_line_printed(code: str) -> str:
+    """The last line ``code`` prints in a fresh interpreter (the checkout first on the path):
+    what a fresh ``st3d-ld`` process imports, unaffected by this test process's imports."""
+    result = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True,
+                            text=True, env={**os.environ, "PYTHONPATH": str(REPO)}, check=True)
+    return result.stdout.strip().splitlines()[-1]
+
+
 def test_beam_commands_do_not_import_torch(scans, tmp_path):
     scan = scans / "training" / "velodyne" / "000000.bin"
     code = (
@@ -187,9 +195,7 @@ def test_beam_commands_do_not_import_torch(scans, tmp_path):
         f"{str(tmp_path / 'd')!r}, '--workers', '1', '--quiet'])\n"
         "main(['beams', 'plan', '--source', 'waymo_top', '--target', 'nuscenes_hdl32e'])\n"
         "print(sorted(m for m in ('torch', 'matplotlib', 'sklearn') if m in sys.modules))\n")
-    result = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True,
-                            text=True, env={**os.environ, "PYTHONPATH": str(REPO)}, check=True)
-    assert result.stdout.strip().splitlines()[-1] == "[]"
+    assert _last_line_printed(code) == "[]"
     help_run = subprocess.run([sys.executable, "-X", "importtime", "-m", "st3d_plugin.cli.main",
                                "beams", "--help"], cwd=REPO, capture_output=True, text=True,
                               env={**os.environ, "PYTHONPATH": str(REPO)})
@@ -208,9 +214,7 @@ def test_quiet_downsample_imports_only_its_command_group(scans, tmp_path):
         f"{str(tmp_path / 'd')!r}, '--workers', '1', '--quiet'])\n"
         "print(sorted(m for m in ('tqdm', 'yaml', 'st3d_plugin.sim', 'st3d_plugin.integrations',"
         " 'st3d_plugin.cli.train') if m in sys.modules))\n")
-    result = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True,
-                            text=True, env={**os.environ, "PYTHONPATH": str(REPO)}, check=True)
-    assert result.stdout.strip().splitlines()[-1] == "[]"
+    assert _last_line_printed(code) == "[]"
 
 
 def test_downsample_of_a_kitti_root_links_the_rest_of_it(capsys, scans, tmp_path):
