@@ -295,15 +295,27 @@ def test_tiny_run_end_to_end_then_resumed_without_training(tmp_path, tiny_sim_da
     # them: a longer ST3D, run from another folder, starts from the recorded source model
     assert json.loads((seed_dir / "source" / "result.json").read_text())["checkpoint"] \
         .startswith("steps/source-")
-    elsewhere = tmp_path / "elsewhere"
-    elsewhere.mkdir()
-    monkeypatch.chdir(elsewhere)
-    longer = with_options(replace(load_run_preset("tiny"), epochs={
-        "SOURCE": 1, "LD_STAGE": 1, "SELF_TRAIN": 2, "ORACLE": 1}), methods=["st3d"])
-    lines = []
-    run_preset(longer, Path("..") / "out", tiny_sim_data, workers=0, progress=False,
-               announce=lines.append)
-    assert "ST3D: self-train from the source model" in "\n".join(lines)
+
+    def st3d_from(folder: Path, self_train_epochs: int) -> str:
+        """A longer ST3D (so it trains), started from ``folder``; its log."""
+        folder.mkdir()
+        monkeypatch.chdir(folder)
+        longer = with_options(replace(load_run_preset("tiny"), epochs={
+            "SOURCE": 1, "LD_STAGE": 1, "SELF_TRAIN": self_train_epochs, "ORACLE": 1}),
+            methods=["st3d"])
+        lines = []
+        run_preset(longer, Path("..") / "out", tiny_sim_data, workers=0, progress=False,
+                   announce=lines.append)
+        return "\n".join(lines)
+
+    assert "ST3D: self-train from the source model" in st3d_from(tmp_path / "elsewhere", 2)
+    # a result written before that, relative to the folder its run started in (tmp_path),
+    # is found from yet another folder through its step folder
+    source_result = seed_dir / "source" / "result.json"
+    stored = json.loads(source_result.read_text())
+    stored["checkpoint"] = "out/" + stored["checkpoint"]
+    source_result.write_text(json.dumps(stored))
+    assert "ST3D: self-train from the source model" in st3d_from(tmp_path / "another", 3)
 
 
 def test_a_pretraining_method_of_the_registry_joins_the_ladder(tmp_path, tiny_sim_data,

@@ -163,18 +163,26 @@ class SettingRun:
             atomic_write_text(path, json.dumps(stored, indent=2, sort_keys=True) + "\n")
         _link(self.root / step, out_dir)
         if "checkpoint" in stored:
-            stored = {**stored, "checkpoint": self._on_disk(stored["checkpoint"])}
+            stored = {**stored, "checkpoint": self._on_disk(stored["checkpoint"], out_dir)}
         self.results[step] = stored
         return stored
 
-    def _on_disk(self, recorded: str) -> str:
-        """A result's checkpoint: relative to OUTPUT; results written before that was so hold
-        it relative to the folder their run started in, which is tried when OUTPUT lacks it."""
+    def _on_disk(self, recorded: str, out_dir: Path) -> str:
+        """A result's checkpoint: relative to OUTPUT. Results written before that was so hold
+        it relative to the folder their run started in, unknown now; the checkpoint is then
+        found inside the step's own folder ``out_dir`` (the recorded path names it), or from
+        the folder this run started in."""
         path = Path(recorded)
         if path.is_absolute():
             return recorded
         under_output = self.run.output / path
-        return str(under_output if under_output.exists() or not path.exists() else path)
+        if under_output.exists():
+            return str(under_output)
+        if out_dir.name in path.parts[:-1]:
+            inside = out_dir.joinpath(*path.parts[path.parts.index(out_dir.name) + 1:])
+            if inside.exists():
+                return str(inside)
+        return str(path if path.exists() else under_output)
 
 
 def _replace_strings(node: Any, table: Mapping[str, str]) -> Any:
