@@ -284,6 +284,52 @@ def test_evaluation_of_perfect_predictions(layout):
     assert dataset.evaluation(shifted, ["Car"])["Car"]["3d"]["R40"]["moderate"] == 0.0
 
 
+def test_shift_coor_moves_points_and_boxes_and_predictions_come_back(layout):
+    """ST3D's SHIFT_COOR: points and boxes in the frame the model sees, predictions back in
+    the sensor's frame (KITTI files), pseudo labels taken in the model's frame; the middle
+    domain thins in the sensor's frame and shifts after."""
+    from st3d_plugin.beams.plan import parse_mode
+    from st3d_plugin.data.paired import MiddleDomainDataset
+
+    shift = np.array([1.0, -2.0, 0.5])
+    plain = KittiDataset(sim_cfg(augment=False), CLASSES, training=False, root_path=layout)
+    cfg = sim_cfg(augment=False)
+    cfg.SHIFT_COOR = shift.tolist()
+    moved = KittiDataset(cfg, CLASSES, training=False, root_path=layout)
+    before, after = plain[0], moved[0]
+    # the z shift keeps every point inside the range: the same points, moved
+    np.testing.assert_allclose(after["points"][:, :3], before["points"][:, :3] + shift,
+                               atol=1e-5)
+    np.testing.assert_allclose(after["gt_boxes"][:, :3], before["gt_boxes"][:, :3] + shift,
+                               atol=1e-5)
+    np.testing.assert_array_equal(after["gt_boxes"][:, 3:], before["gt_boxes"][:, 3:])
+    # a perfect prediction in the model's frame is the label in the KITTI file
+    pred = {"pred_boxes": after["gt_boxes"][:, :7], "pred_scores": np.array([0.9]),
+            "pred_labels": np.array([1])}
+    annos = moved.predictions_to_annotations(pred, "000000")
+    label = read_label(layout / "training" / "label_2" / "000000.txt")
+    car = label["name"] == "Car"
+    np.testing.assert_allclose(annos["location"], label["location"][car], atol=0.01)
+    np.testing.assert_allclose(annos["boxes_lidar"], before["gt_boxes"][:, :7], atol=1e-5)
+    unmoved = plain.predictions_to_annotations(dict(pred, pred_boxes=before["gt_boxes"][:, :7]),
+                                               "000000")
+    assert moved.evaluation([annos], ["Car"]) == plain.evaluation([unmoved], ["Car"])
+    # pseudo labels come in the model's frame and are not shifted twice
+    moved.set_label_source(lambda frame_id: (pred["pred_boxes"], np.array([1.0])))
+    np.testing.assert_allclose(moved[0]["gt_boxes"][:, :7], pred["pred_boxes"], atol=1e-5)
+    moved.set_label_source(None)
+    # the pseudo low-beam view: thinned as without the shift, then shifted the same way
+    stage = parse_mode("32", 64)
+    views = [MiddleDomainDataset(dataset, stage, with_teacher=False)[0]
+             for dataset in (plain, moved)]
+    np.testing.assert_allclose(views[1]["points"][:, :3], views[0]["points"][:, :3] + shift,
+                               atol=1e-5)
+    assert 0 < len(views[0]["points"]) < len(before["points"])
+    with pytest.raises(InputError, match="SHIFT_COOR"):
+        KittiDataset(dict(cfg, SHIFT_COOR=[0.0, 1.8]), CLASSES, training=False,
+                     root_path=layout)
+
+
 @pytest.fixture(scope="module")
 def real_root(realdata, tmp_path_factory) -> Path:
     """The real frames through a split file, linked (never copied)."""

@@ -51,6 +51,10 @@ def test_stage_plan_from_profiles_modes_and_lists():
         resolve_ld_config(ld_block(TARGET_MODE="16*", STAGE_EPOCH=3))
     with pytest.raises(InputError, match="DISTILL.MIMIC_REGION='box' should be one of"):
         resolve_ld_config(ld_block(TARGET_MODE="16*", DISTILL={"MIMIC_REGION": "box"}))
+    with pytest.raises(InputError, match="TARGET_SHIFT_COOR shifts TARGET_DATA_PATH's frames"):
+        resolve_ld_config(ld_block(TARGET_MODE="16*", TARGET_SHIFT_COOR=[0, 0, 1]))
+    with pytest.raises(InputError, match=r"TARGET_SHIFT_COOR=\[0, 1\] should be \[dx, dy"):
+        resolve_ld_config(ld_block(TARGET_MODE="16*", TARGET_SHIFT_COOR=[0, 1]))
     ld = resolve_ld_config(ld_block(TARGET_MODE="16*", STAGE_EPOCHS=[4, 2]))
     with pytest.raises(InputError, match="should list 3 epoch counts"):
         stage_epochs(ld, 2, 10)

@@ -72,6 +72,19 @@ def test_every_st3d_config_names_its_pretraining_and_a_valid_target(path):
         assert "SELF_TRAIN" not in cfg
 
 
+def test_cross_sensor_configs_put_the_target_on_the_sources_ground():
+    """The cross-sensor target is shifted by the difference of the sensors' mounting heights
+    (their profiles), the same for LD's stage evaluation and for every ST3D / SN row."""
+    from st3d_plugin.sim.lidar import sensor_from_profile
+
+    ld = resolve_ld_config(load_config(CONFIGS / "cross_ld.yaml").LIDAR_DISTILL)
+    drop = sensor_from_profile(ld.TARGET_PROFILE).mount_height - \
+        sensor_from_profile(ld.SOURCE_PROFILE).mount_height
+    assert ld.TARGET_SHIFT_COOR == pytest.approx([0.0, 0.0, drop])
+    for path in sorted(CONFIGS.glob("cross_*.yaml")):
+        assert load_config(path).DATA_CONFIG_TAR.SHIFT_COOR == ld.TARGET_SHIFT_COOR, path.name
+
+
 @pytest.fixture(scope="module")
 def workdir(tmp_path_factory, tiny_sim_data) -> Path:
     return link_sim_data(tmp_path_factory.mktemp("st3d"), tiny_sim_data)

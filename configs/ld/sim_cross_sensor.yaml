@@ -14,3 +14,8 @@ LIDAR_DISTILL:
     TARGET_MODE: null
     TARGET_PROFILE: nuscenes_hdl32e
     TARGET_DATA_PATH: data/sim/waymo_to_nuscenes/default/target
+    # the target's sensor sits 0.26 m lower (the profiles' MOUNT_HEIGHT_M: nuscenes_hdl32e 1.84,
+    # waymo_top 2.1): its frames are moved down so that the ground lies where the source's does,
+    # as ST3D's SHIFT_COOR [0, 0, 1.8] moves nuScenes' frames to Waymo's ground-level origin
+    # (a mounting height, not a target label); configs/st3d/cross_base.yaml shifts the same
+    TARGET_SHIFT_COOR: [0.0, 0.0, -0.26]

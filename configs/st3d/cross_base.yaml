@@ -37,6 +37,7 @@ SN:
 DATA_CONFIG_TAR:
     _BASE_CONFIG_: ../dataset_configs/sim_kitti.yaml
     DATA_PATH: data/sim/waymo_to_nuscenes/default/target
+    SHIFT_COOR: [0.0, 0.0, -0.26]  # LIDAR_DISTILL.TARGET_SHIFT_COOR's: the sensors' mounts
     DATA_AUGMENTOR:
         # object-level ops off on the target, as ST3D's own Waymo -> nuScenes config has them
         # (its da_nuscenes_dataset.yaml): they move the points inside each pseudo box, and a

@@ -10,9 +10,10 @@ through shared memory, so they reach persistent loader workers too.
 
 A sample is made in two steps: ``raw_frame`` (the raw scan, its ring labels, boxes and class ids,
 with the ground-truth database's objects pasted in when gt_sampling is configured and training)
-and ``sample_from_frame`` (camera crop, the other augmentation ops, encoding, processor). The
-middle-domain wrapper takes the raw frame from the first step, so its pseudo low-beam scans are
-thinned from the same composed scan.
+and ``sample_from_frame`` (camera crop, SHIFT_COOR, the other augmentation ops, encoding,
+processor). The middle-domain wrapper takes the raw frame from the first step, so its pseudo
+low-beam scans are thinned from the same composed scan, in the sensor's own frame (beam
+geometry is about the sensor's origin), and shifted after.
 
 A frame left with no points after the FOV and range filters is not an error: it becomes a sample
 with zero points and zero voxels (and a logged warning), which ``collate_batch`` accepts.
@@ -67,6 +68,9 @@ DATASET_KEYS: KeyTable = {
                           "[xmin, ymin, zmin, xmax, ymax, zmax]: six numbers, each max > its min"),
     "DATA_SPLIT": {"train": text("train"), "test": text("val")},
     "FOV_POINTS_ONLY": flag(True),
+    # ST3D's: added to the points and boxes of every frame after the camera crop, taken off
+    # predictions; puts sensors mounted at different heights in one frame (docs/training.md)
+    "SHIFT_COOR": numbers_list(3, [0.0, 0.0, 0.0], note="[dx, dy, dz] in metres"),
     "IMAGE_SHAPE": numbers_list(2, (375, 1242), low=1, integral=True,  # KITTI's
                                 note="(height, width) in pixels"),
     "DATA_AUGMENTOR": AUGMENTOR_KEYS,
@@ -108,6 +112,7 @@ class KittiDataset:
         self.point_cloud_range = np.asarray(cfg.POINT_CLOUD_RANGE, dtype=np.float64)
         self.image_shape = tuple(int(v) for v in cfg.IMAGE_SHAPE)
         self.fov_points_only = cfg.FOV_POINTS_ONLY
+        self.shift_coor = np.asarray(cfg.SHIFT_COOR, dtype=np.float64)
         self.encoder = PointFeatureEncoder(cfg.POINT_FEATURE_ENCODING,
                                            f"{where}.POINT_FEATURE_ENCODING")
         # applied in training, but checked in both modes
@@ -145,8 +150,9 @@ class KittiDataset:
 
     def set_label_source(self, source: Optional[LabelSource]) -> None:
         """Take each frame's boxes from ``source(frame_id)`` instead of its label file (None: the
-        label file again), e.g. pseudo labels on an unlabelled target. Every box is then selected
-        and movable; class ids < 0 stay ignore regions. Loader workers copy the source when they
+        label file again), e.g. pseudo labels on an unlabelled target, in the frame the model
+        sees (SHIFT_COOR applied, as predictions are). Every box is then selected and movable;
+        class ids < 0 stay ignore regions. Loader workers copy the source when they
         start, so a source that changes between epochs needs non-persistent workers."""
         self._label_source = source
 
@@ -198,8 +204,8 @@ class KittiDataset:
         return frame
 
     def sample_from_frame(self, frame: RawFrame, rng: np.random.Generator) -> Dict[str, Any]:
-        """Camera crop, the augmentation ops (training), features and the point processor; the
-        frame itself is left as it is (the middle domain thins it afterwards)."""
+        """Camera crop, SHIFT_COOR, the augmentation ops (training), features and the point
+        processor; the frame itself is left as it is (the middle domain thins it afterwards)."""
         sample: Dict[str, Any] = {"points": frame.points, "frame_id": frame.frame_id,
                                   "use_lead_xyz": True}
         if frame.ring is not None:
@@ -208,6 +214,8 @@ class KittiDataset:
             take_points(sample, np.flatnonzero(fov_mask(frame.points, frame.calib,
                                                         self.image_shape)))
         boxes, class_ids = frame.boxes.copy(), frame.class_ids
+        sample["points"] = self.shifted(sample["points"])
+        boxes[:, :3] += self.shift_coor
         selected = class_ids != 0
         record = AugmentationRecord([] if frame.paste_entry is None else [frame.paste_entry])
         if self.training and self.augmentor.ops:
@@ -228,6 +236,15 @@ class KittiDataset:
                         frame.frame_id, self.root)
         return sample
 
+    def shifted(self, points: np.ndarray) -> np.ndarray:
+        """``points`` (N, C) in the frame the model sees: SHIFT_COOR added to x, y, z (a new
+        array; the same one when there is no shift)."""
+        if not self.shift_coor.any():
+            return points
+        out = points.copy()
+        out[:, :3] += self.shift_coor.astype(points.dtype)
+        return out
+
     def _objects(self, frame_id: str, calib: Calibration) -> Tuple[np.ndarray, np.ndarray]:
         """LiDAR boxes (M, 7) and class ids (M,) of the frame before augmentation: 0 marks an
         object of a class not trained on (it takes part in augmentation, then is dropped)."""
@@ -240,6 +257,7 @@ class KittiDataset:
                 raise InputError(f"label source for frame {frame_id}: {len(boxes)} boxes with "
                                  f"class ids {class_ids.tolist()}; ids should be +-1.."
                                  f"{len(self.class_names)}, one per box")
+            boxes[:, :3] -= self.shift_coor  # to the sensor's frame, as a label file's boxes
             return boxes, class_ids
         annos = self.get_annotations(frame_id)
         rows, boxes = label_objects(annos, calib)
@@ -252,8 +270,10 @@ class KittiDataset:
     def predictions_to_annotations(self, pred_dict: Mapping[str, Any], frame_id: str
                                    ) -> Annotations:
         """LiDAR predictions (pred_boxes (K, 7), pred_scores (K,), pred_labels (K,) 1-based, numpy
-        or CPU tensors) -> KITTI camera-frame annotations with 2-D boxes, alpha and score."""
-        boxes = np.asarray(pred_dict["pred_boxes"], dtype=np.float64).reshape(-1, 7)
+        or CPU tensors; SHIFT_COOR is taken off) -> KITTI camera-frame annotations with 2-D
+        boxes, alpha and score, and ``boxes_lidar`` in the sensor's frame."""
+        boxes = np.asarray(pred_dict["pred_boxes"], dtype=np.float64).reshape(-1, 7) \
+            - np.concatenate([self.shift_coor, np.zeros(4)])  # the sensor's frame
         scores = np.asarray(pred_dict["pred_scores"], dtype=np.float64).reshape(-1)
         labels = np.asarray(pred_dict["pred_labels"]).astype(np.int64).reshape(-1)
         if len(labels) and (labels.min() < 1 or labels.max() > len(self.class_names)):

@@ -192,12 +192,14 @@ class MiddleDomainDataset:
 
     def _finish(self, scan: Dict[str, Any], like: Mapping[str, Any], stream: int
                 ) -> Dict[str, Any]:
-        """FOV filter, the frame's augmentation replayed, features and the point processor."""
+        """FOV filter, SHIFT_COOR, the frame's augmentation replayed, features and the point
+        processor."""
         frame_id = like["frame_id"]
         base = self.base
         if base.fov_points_only:
             inside = fov_mask(scan["points"], base.get_calib(frame_id), base.image_shape)
             take_points(scan, np.flatnonzero(inside))
+        scan["points"] = base.shifted(scan["points"])
         record: AugmentationRecord = like["aug_record"]
         points, kept = record.replay_indexed(scan["points"])
         take_points(scan, kept)

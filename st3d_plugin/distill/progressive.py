@@ -34,7 +34,7 @@ from easydict import EasyDict
 from st3d_plugin.beams.label_source import BEAM_LABELS_KEY
 from st3d_plugin.beams.plan import Stage, parse_mode, plan_stages
 from st3d_plugin.beams.profiles import load_profile
-from st3d_plugin.checks import is_bool, is_int, is_list, is_name, is_optional_name
+from st3d_plugin.checks import is_bool, is_int, is_list, is_name, is_number, is_optional_name
 from st3d_plugin.config import KeyTable, resolve_keys
 from st3d_plugin.data.loader import build_dataloader
 from st3d_plugin.data.paired import MiddleDomainDataset, paired_loader
@@ -79,6 +79,9 @@ LD_KEYS: KeyTable = {
     "OFFLINE_DIRS": (None, lambda v: v is None or (isinstance(v, Mapping) and all(
         isinstance(p, str) for p in v.values())), "a mapping of mode -> folder, or null"),
     "TARGET_DATA_PATH": (None, is_optional_name, "a KITTI-layout root or null"),
+    "TARGET_SHIFT_COOR": (None, lambda v: v is None or (is_list(v) and len(v) == 3 and all(
+        is_number(c) for c in v)), "[dx, dy, dz] in metres, TARGET_DATA_PATH's SHIFT_COOR "
+                                   "(as DATA_CONFIG_TAR's), or null"),
     "DISTILL": (None, lambda v: v is None or isinstance(v, Mapping), "a mapping"),
 }
 
@@ -93,6 +96,9 @@ def resolve_ld_config(block: Optional[Mapping]) -> EasyDict:
     if len(targets) != 1:
         raise InputError(f"LIDAR_DISTILL should set exactly one of TARGET_PROFILE, TARGET_MODE "
                          f"and STAGES, got {targets or 'none'}")
+    if out.TARGET_SHIFT_COOR is not None and out.TARGET_DATA_PATH is None:
+        raise InputError("LIDAR_DISTILL.TARGET_SHIFT_COOR shifts TARGET_DATA_PATH's frames, but "
+                         "TARGET_DATA_PATH is null")
     out.DISTILL = resolve_distill_config(out.DISTILL)
     return out
 
@@ -195,10 +201,13 @@ def train_student(cfg: Mapping, ld: Mapping, stage_dir: Path, stage: Stage,
 
 def evaluate_stage(cfg: Mapping, ld: Mapping, ckpt: Path, final_stage: Stage, out_dir: Path,
                    options: TrainOptions) -> Dict[str, Any]:
-    """KITTI AP of ``ckpt`` on the target: TARGET_DATA_PATH's test split, else the source's test
-    split downsampled to ``final_stage``."""
+    """KITTI AP of ``ckpt`` on the target: TARGET_DATA_PATH's test split (shifted by
+    TARGET_SHIFT_COOR), else the source's test split downsampled to ``final_stage``."""
     batch = cfg["OPTIMIZATION"].get("BATCH_SIZE_PER_GPU", 1)
-    dataset, loader, _ = build_dataloader(cfg["DATA_CONFIG"], cfg["CLASS_NAMES"], batch,
+    data_cfg = dict(cfg["DATA_CONFIG"])
+    if ld["TARGET_SHIFT_COOR"] is not None:
+        data_cfg["SHIFT_COOR"] = list(ld["TARGET_SHIFT_COOR"])
+    dataset, loader, _ = build_dataloader(data_cfg, cfg["CLASS_NAMES"], batch,
                                           training=False, workers=options.workers,
                                           root_path=ld["TARGET_DATA_PATH"])
     if ld["TARGET_DATA_PATH"] is None:
@@ -217,6 +226,8 @@ def _stage_eval(cfg: Mapping, ld: Mapping, job: StageJob, final_stage: Stage,
     index, stage, ckpt, stage_dir = job.index, job.stage, job.checkpoint, job.stage_dir
     path = stage_dir / "stage_eval.json"
     target = ld["TARGET_DATA_PATH"] or f"pseudo {final_stage.name} of the source test split"
+    if ld["TARGET_SHIFT_COOR"] is not None:  # another frame: not the same evaluation
+        target += f" shifted by {list(ld['TARGET_SHIFT_COOR'])}"
     if path.is_file():
         previous = json.loads(path.read_text())
         if previous.get("checkpoint") == str(ckpt) and previous.get("eval_on") == target:
