@@ -302,6 +302,10 @@ def _table(result: Dict[str, Any], label: str) -> str:
         f"{result['ms_per_step']['plain']:.0f}" for _ in distill) + " |")
     lines.append("| **ratio distillation / plain** | " + " | ".join(
         f"**{result['ratio'][n]:.2f}x**" for n in distill) + " |")
+    for n in distill if "rounds" in result else ():  # the spread the median hides
+        ratios = sorted(r["ratio"][n] for r in result["rounds"])
+        lines.append(f"rounds at {n}: " + " / ".join(f"{r:.2f}" for r in ratios)
+                     + f" (min {ratios[0]:.2f}, max {ratios[-1]:.2f})")
     return "\n".join(lines)
 
 

@@ -48,6 +48,10 @@ def test_forward_adds_openpcdet_keys_with_expected_shapes(batch, iou_branch):
         assert out["iou_preds"].shape == (2, 40, 40, 2)
         assert out["batch_iou_preds"].shape == (2, 3200)
     model.eval()
+    evaluated = model(dict(batch))
+    # every anchor decoded without a gather is the same as naming them all
+    assert torch.equal(evaluated["batch_box_preds"],
+                       model.dense_head.decode(evaluated, torch.arange(3200)))
     with torch.no_grad():
         decoded = model(dict(batch))["batch_box_preds"]
     assert decoded.shape == (2, 3200, 7)

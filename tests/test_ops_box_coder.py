@@ -33,6 +33,43 @@ def test_round_trip(sincos):
     torch.testing.assert_close(wrapped, torch.zeros(30, dtype=torch.float64), atol=1e-9, rtol=0)
 
 
+def _decode_by_formula(deltas, anchors, sincos):
+    """OpenPCDet's ResidualCoder.decode, written on the (..., code_size) rows as it is."""
+    size_a = anchors[..., 3:6].clamp(min=1e-5)
+    diagonal = torch.hypot(size_a[..., 0], size_a[..., 1])
+    xy = deltas[..., 0:2] * diagonal[..., None] + anchors[..., 0:2]
+    z = deltas[..., 2:3] * size_a[..., 2:3] + anchors[..., 2:3]
+    size = torch.exp(deltas[..., 3:6]) * size_a
+    if sincos:
+        heading = torch.atan2(deltas[..., 7:8] + torch.sin(anchors[..., 6:7]),
+                              deltas[..., 6:7] + torch.cos(anchors[..., 6:7]))
+        extra = deltas[..., 8:] + anchors[..., 7:]
+    else:
+        heading = deltas[..., 6:7] + anchors[..., 6:7]
+        extra = deltas[..., 7:] + anchors[..., 7:]
+    return torch.cat([xy, z, size, heading, extra], dim=-1)
+
+
+@pytest.mark.parametrize("sincos", [False, True])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_decode_equals_the_row_formula(sincos, dtype):
+    """Decoding column by column (contiguous columns, 2-3x faster) is the same arithmetic per
+    element, on broadcast anchors and extra columns: equal to the bit in float32 (the models'
+    dtype), within rounding in float64 (where torch's strided and contiguous loops can differ
+    in the last bit)."""
+    coder = ResidualCoder(encode_angle_by_sincos=sincos)
+    generator = torch.Generator().manual_seed(3)
+    deltas = torch.randn(3, 500, coder.code_size + 2, generator=generator, dtype=dtype) * 0.3
+    anchors = random_boxes(4, 500, extra=2).to(dtype).unsqueeze(0)
+    decoded = coder.decode(deltas, anchors)
+    assert decoded.shape == (3, 500, 9) and decoded.is_contiguous()
+    reference = _decode_by_formula(deltas, anchors, sincos)
+    if dtype == torch.float32:
+        assert torch.equal(decoded, reference)
+    else:
+        torch.testing.assert_close(decoded, reference, rtol=1e-15, atol=1e-12)
+
+
 def test_known_targets():
     anchor = torch.tensor([[0.0, 0.0, -1.0, 3.0, 4.0, 1.5, 0.0]])
     box = torch.tensor([[5.0, -10.0, 0.5, 6.0, 4.0, 1.5, 0.25]])

@@ -5,7 +5,6 @@ Subcommands: label, stats, downsample, preview, plan, profiles. See docs/beams.m
 from __future__ import annotations
 
 import argparse
-import ctypes
 import io
 import json
 import os
@@ -26,6 +25,7 @@ from st3d_plugin.beams.sensor_labeller import SensorLabeller
 from st3d_plugin.beams.stats import ScanStats, aggregate, scan_stats
 from st3d_plugin.errors import InputError
 from st3d_plugin.fileio import atomic_write_bytes, atomic_write_text
+from st3d_plugin.malloc import keep_freed_memory
 
 DEFAULT_BEAMS = {"kitti": 64, "nuscenes": 32}
 EGO_RANGE_M = {"kitti": 0.0, "nuscenes": 3.0}  # nuScenes sweeps hold returns from the ego car
@@ -219,21 +219,8 @@ _WORKER: Dict[str, SensorLabeller] = {}  # this process's labeller, set by _init
 
 
 def _init_worker(labeller: SensorLabeller) -> None:
-    _keep_freed_memory()
+    keep_freed_memory()  # a frame's ~0.5 MB arrays, reused frame after frame
     _WORKER["labeller"] = labeller
-
-
-def _keep_freed_memory() -> None:
-    """Let glibc's malloc keep freed memory for reuse: a frame's ~0.5 MB arrays are otherwise
-    handed back to the kernel and faulted in again every frame (0.2 s of system time on 45 KITTI
-    sweeps, a quarter of the command's). Nothing changes where the C library is not glibc; the
-    labels and outputs are the same either way."""
-    try:
-        mallopt = ctypes.CDLL(None).mallopt
-    except (OSError, AttributeError, TypeError):  # no C library by that name, or no mallopt
-        return
-    mallopt(-3, 64 << 20)  # M_MMAP_THRESHOLD: arrays under 64 MB come from the heap
-    mallopt(-1, 256 << 20)  # M_TRIM_THRESHOLD: keep up to 256 MB of freed heap
 
 
 def _downsample_one(job: Tuple[str, str, str, Stage, int]) -> bool:
@@ -262,7 +249,7 @@ def _write_manifest(path: Path, manifest: dict) -> None:
 
 
 def cmd_downsample(args: argparse.Namespace) -> int:
-    _keep_freed_memory()
+    keep_freed_memory()  # a frame's ~0.5 MB arrays, reused frame after frame
     stage, beams = _stage(args)
     files = _scan_files([args.src], args.format)
     dst = Path(args.output)

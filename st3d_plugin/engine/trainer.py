@@ -47,6 +47,7 @@ from st3d_plugin.engine.optimization import IterationSchedule
 from st3d_plugin.engine.options import DEFAULT_CKPT_SAVE_INTERVAL_MINUTES
 from st3d_plugin.engine.precise_bn import DEFAULT_BATCHES, PreciseBNHook
 from st3d_plugin.errors import InputError, NonFiniteLossError
+from st3d_plugin.malloc import keep_freed_memory
 
 LOGGER = logging.getLogger(__name__)
 
@@ -140,6 +141,7 @@ class Trainer:
             # denormal floats (tiny gradients, BatchNorm terms) cost the CPU tens of cycles
             # each; flushed to zero, steps are faster (docs/training.md, Throughput)
             torch.set_flush_denormal(True)
+            keep_freed_memory()  # the step's feature maps reuse the last step's memory
 
     # -- state -------------------------------------------------------------------------------
     def state_dict(self, epoch_batches: int = 0,

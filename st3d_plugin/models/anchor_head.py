@@ -10,7 +10,7 @@ Everything the losses need comes from the batch dict (no state is kept between f
 from __future__ import annotations
 
 import math
-from typing import Dict, Sequence, Tuple
+from typing import Dict, Optional, Sequence, Tuple
 
 import torch
 import torch.nn.functional as F
@@ -140,22 +140,27 @@ class AnchorHeadSingle(nn.Module):
         batch["batch_cls_preds"] = cls_preds.view(b, num, self.num_class).float()
         batch["cls_preds_normalized"] = False
         if not self.training:  # training needs only the matched anchors' boxes (the IoU loss)
-            batch["batch_box_preds"] = self.decode(batch, torch.arange(num, device=features.device))
+            batch["batch_box_preds"] = self.decode(batch)
         return batch
 
-    def decode(self, batch: Dict, anchor_index: torch.Tensor) -> torch.Tensor:
-        """Boxes (B, len(anchor_index), 7) of the given anchors, the direction bin applied."""
+    def decode(self, batch: Dict, anchor_index: Optional[torch.Tensor] = None) -> torch.Tensor:
+        """Boxes (B, len(anchor_index), 7) of the given anchors (None: all of them, without
+        a gather), the direction bin applied."""
         b = batch["box_preds"].shape[0]
         num = self.anchors.shape[0]
-        deltas = batch["box_preds"].view(b, num, -1)[:, anchor_index]
-        boxes = self.box_coder.decode(deltas, self.anchors[anchor_index].unsqueeze(0))
-        if self.conv_dir_cls is None:
-            return boxes
-        dir_logits = batch["dir_cls_preds"].view(b, num, self.num_dir_bins)[:, anchor_index]
-        period = 2 * math.pi / self.num_dir_bins
-        heading = limit_period(boxes[..., 6] - self.dir_offset, self.dir_limit_offset, period)
-        heading = heading + self.dir_offset + period * dir_logits.argmax(dim=-1).to(boxes.dtype)
-        return torch.cat([boxes[..., :6], heading.unsqueeze(-1), boxes[..., 7:]], dim=-1)
+        deltas, anchors = batch["box_preds"].view(b, num, -1), self.anchors
+        if anchor_index is not None:
+            deltas, anchors = deltas[:, anchor_index], anchors[anchor_index]
+        columns = self.box_coder.decode_columns(deltas, anchors.unsqueeze(0))
+        if self.conv_dir_cls is not None:
+            dir_logits = batch["dir_cls_preds"].view(b, num, self.num_dir_bins)
+            if anchor_index is not None:
+                dir_logits = dir_logits[:, anchor_index]
+            period = 2 * math.pi / self.num_dir_bins
+            heading = limit_period(columns[6] - self.dir_offset, self.dir_limit_offset, period)
+            columns[6] = heading + self.dir_offset + period * dir_logits.argmax(dim=-1).to(
+                heading.dtype)
+        return torch.stack(columns, dim=-1)
 
     def losses(self, batch: Dict) -> Dict[str, torch.Tensor]:
         """Named loss terms from the predictions and ``gt_boxes`` in ``batch``, normalised as

@@ -4,6 +4,8 @@ normalised by the anchor's BEV diagonal (z by its height), log size ratios, head
 differences."""
 from __future__ import annotations
 
+from typing import List
+
 import torch
 
 
@@ -31,21 +33,27 @@ class ResidualCoder:
         extra = boxes[..., 7:] - anchors[..., 7:]
         return torch.cat([xy, z, size, *angle, extra], dim=-1)
 
+    def decode_columns(self, deltas: torch.Tensor, anchors: torch.Tensor) -> List[torch.Tensor]:
+        """(..., code_size) deltas and (..., 7+C) anchors -> the 7+C decoded columns, each
+        (...,) and contiguous: one copy of each input to columns first, as elementwise work on
+        strided columns is several times slower on a CPU (the same arithmetic per element)."""
+        d = deltas.movedim(-1, 0).contiguous()
+        a = anchors.movedim(-1, 0).contiguous()
+        anchor_size = a[3:6].clamp(min=1e-5)
+        diagonal = torch.hypot(anchor_size[0], anchor_size[1])
+        x = d[0] * diagonal + a[0]
+        y = d[1] * diagonal + a[1]
+        z = d[2] * anchor_size[2] + a[2]
+        size = torch.exp(d[3:6]) * anchor_size
+        if self.encode_angle_by_sincos:
+            heading = torch.atan2(d[7] + torch.sin(a[6]), d[6] + torch.cos(a[6]))
+            extra_deltas = d[8:]
+        else:
+            heading = d[6] + a[6]
+            extra_deltas = d[7:]
+        extra = extra_deltas + a[7:]
+        return [x, y, z, *size.unbind(0), heading, *extra.unbind(0)]
+
     def decode(self, deltas: torch.Tensor, anchors: torch.Tensor) -> torch.Tensor:
         """(..., code_size) deltas and (..., 7+C) anchors -> (..., 7+C) boxes."""
-        anchor_size = anchors[..., 3:6].clamp(min=1e-5)
-        diagonal = torch.hypot(anchor_size[..., 0], anchor_size[..., 1])
-        xy = deltas[..., 0:2] * diagonal[..., None] + anchors[..., 0:2]
-        z = deltas[..., 2:3] * anchor_size[..., 2:3] + anchors[..., 2:3]
-        size = torch.exp(deltas[..., 3:6]) * anchor_size
-        heading_anchor = anchors[..., 6:7]
-        if self.encode_angle_by_sincos:
-            cos = deltas[..., 6:7] + torch.cos(heading_anchor)
-            sin = deltas[..., 7:8] + torch.sin(heading_anchor)
-            heading = torch.atan2(sin, cos)
-            extra_deltas = deltas[..., 8:]
-        else:
-            heading = deltas[..., 6:7] + heading_anchor
-            extra_deltas = deltas[..., 7:]
-        extra = extra_deltas + anchors[..., 7:]
-        return torch.cat([xy, z, size, heading, extra], dim=-1)
+        return torch.stack(self.decode_columns(deltas, anchors), dim=-1)
