@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from st3d_plugin.config import load_config
 from st3d_plugin.eval.kitti import DIFFICULTIES, MAX_OCCLUSION, MAX_TRUNCATION, MIN_HEIGHT
 from st3d_plugin.formats.kitti import boxes_camera_to_lidar, read_calib, read_label
 from st3d_plugin.ops.iou import boxes_bev_iou, paired_boxes_iou3d
@@ -75,6 +76,16 @@ def _quality_summary(rows: np.ndarray) -> dict:
             "height_m": p10_p90(rows[:, 4]), "z_median_m": float(np.median(rows[:, 5]))}
 
 
+def _shift_coor(bank: Path) -> np.ndarray:
+    """DATA_CONFIG_TAR.SHIFT_COOR of the self-training run that wrote ``bank``
+    (RUN/ps_label/ps_label_eN.npz next to RUN/config.yaml), zeros without one."""
+    config = bank.resolve().parent.parent / "config.yaml"
+    shift = None
+    if config.is_file():
+        shift = (load_config(config).get("DATA_CONFIG_TAR") or {}).get("SHIFT_COOR")
+    return np.zeros(3) if shift is None else np.asarray(shift, dtype=np.float64)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -82,14 +93,22 @@ def main() -> None:
     parser.add_argument("--root", required=True, type=Path, help="KITTI root of the labels")
     parser.add_argument("--class_name", default="Car")
     parser.add_argument("--iou", type=float, default=0.5, help="BEV IoU of a hit")
+    parser.add_argument("--shift-coor", type=float, nargs=3, default=None, metavar="D",
+                        help="the run's DATA_CONFIG_TAR.SHIFT_COOR (pseudo boxes are in the "
+                             "model's frame; default: the config.yaml of the bank's run "
+                             "folder, else none)")
     args = parser.parse_args()
     bank = PseudoLabelBank.load(args.bank)
+    shift = _shift_coor(args.bank) if args.shift_coor is None else np.array(args.shift_coor)
+    if shift.any():
+        print(f"pseudo boxes moved by {(0.0 - shift + 0.0).tolist()} into the labels' frame (SHIFT_COOR)")
     totals = dict.fromkeys(("positive", "positive_hit", "ignored", "ignored_hit"), 0)
     fates = {group: dict.fromkeys(("cars", "positive", "ignored_only"), 0)
              for group in ("all", "moderate")}
     located = []  # per positive that hits a car: (3-D IoU, heading error, dl, dw, dh, dz)
     for frame_id in sorted(bank.frames):
-        boxes = bank[frame_id].boxes
+        boxes = bank[frame_id].boxes.copy()
+        boxes[:, :3] -= shift
         cars, moderate = car_boxes(args.root, frame_id, args.class_name)
         positive, ignored = boxes[:, 7] > 0, boxes[:, 7] < 0
         bev = np.zeros((len(boxes), len(cars)))
