@@ -6,6 +6,7 @@ import json
 import shutil
 from dataclasses import replace
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Optional
 
 import pytest
@@ -14,7 +15,7 @@ from st3d_plugin import run as run_module
 from st3d_plugin.cli.main import main
 from st3d_plugin.errors import InputError
 from st3d_plugin.run import steps as steps_module
-from st3d_plugin.run import (SETTINGS, Data, check_claims, format_table, ld_config,
+from st3d_plugin.run import (SETTINGS, Data, check_claims, format_table, get_step, ld_config,
                              load_run_preset, run_preset, step_config, subset_split,
                              with_options, write_report)
 
@@ -107,6 +108,13 @@ def test_step_configs_point_every_row_at_the_same_target(tmp_path):
             cross_after_ld.SELF_TRAIN.SRC.PSEUDO_BEAMS.MODE) == ("waymo_top", "16*")
     assert cross.DATA_CONFIG_TAR.DATA_PATH == str(tmp_path / "target")
     assert cross.DATA_CONFIG.DATA_PATH == str(tmp_path / "source")
+    # the cross oracle trains on the target's frames in the frame they are scored in
+    cross_data = _data(tmp_path, cross=True)
+    context = SimpleNamespace(setting=SETTINGS["cross"], preset=preset, data=cross_data)
+    oracle = get_step("oracle").configure(
+        context, step_config(SETTINGS["cross"], "oracle", cross_data, preset), {})
+    assert oracle.DATA_CONFIG.DATA_PATH == str(tmp_path / "target")
+    assert oracle.DATA_CONFIG.SHIFT_COOR == oracle.DATA_CONFIG_TAR.SHIFT_COOR == [0.0, 0.0, -0.26]
 
 
 def test_ld_gets_the_shared_source_model_and_one_epoch_count_per_stage(tmp_path):

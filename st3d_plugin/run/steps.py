@@ -245,13 +245,17 @@ def _oracle_estimate(run: StepContext) -> float:
 
 
 def _oracle_configure(run: StepContext, cfg: Any, checkpoints: Mapping[str, str]) -> Any:
-    """A real target: its own labelled frames, as many as the source model had. A pseudo
+    """A real target: its own labelled frames, as many as the source model had, in the frame
+    DATA_CONFIG_TAR scores in (its SHIFT_COOR). A pseudo
     target: the source's labelled frames thinned to the target's mode (the paper's density
     alignment): ``LIDAR_DISTILL.STAGES`` names that one scan, without mimic or teacher."""
     cfg.OPTIMIZATION.NUM_EPOCHS = run.preset.epochs["ORACLE"]
     if run.setting.mode is None:
         cfg.DATA_CONFIG.DATA_PATH = str(run.data.target_root)
         cfg.DATA_CONFIG.DATA_SPLIT.train = run.data.oracle_train
+        shift = cfg.get("DATA_CONFIG_TAR", {}).get("SHIFT_COOR")
+        if shift is not None:  # trained in the frame it is scored in
+            cfg.DATA_CONFIG.SHIFT_COOR = list(shift)
         return cfg
     ld = cfg.LIDAR_DISTILL
     ld.TARGET_MODE, ld.STAGES, ld.USE_MIMIC = None, [run.setting.mode], False
