@@ -101,7 +101,8 @@ def main() -> None:
     bank = PseudoLabelBank.load(args.bank)
     shift = _shift_coor(args.bank) if args.shift_coor is None else np.array(args.shift_coor)
     if shift.any():
-        print(f"pseudo boxes moved by {(0.0 - shift + 0.0).tolist()} into the labels' frame (SHIFT_COOR)")
+        moved = (0.0 - shift).tolist()  # 0.0 - 0.0 is 0.0 where -0.0 would print
+        print(f"pseudo boxes moved by {moved} into the labels' frame (SHIFT_COOR)")
     totals = dict.fromkeys(("positive", "positive_hit", "ignored", "ignored_hit"), 0)
     fates = {group: dict.fromkeys(("cars", "positive", "ignored_only"), 0)
              for group in ("all", "moderate")}
