@@ -19,13 +19,17 @@ source, as `st3d-ld run` simulates it), batch 4, 2 torch threads (`st3d-ld run`'
   median ms per step of each, and the ratio distillation / plain;
 - the distillation steps' parts, timed inside those same steps: the teacher's forward pass
   (VFE, scatter, 2-D backbone), its dense head (convs and box decoding: the proposals), NMS
-  (``select_proposals``), ROI sampling (``sample_rois``), ROI pooling (both maps, forward:
+  (``select_proposals``), ROI sampling (``sample_rois``; ``match_gt`` and ``draw_rois``
+  after), ROI pooling (both maps, forward:
   ``roi_grid_pool`` before, ``RoIGridSampler`` after), the ROI head (when --roi-head), the
   mimic loss (forward), the hook's rest (moving the teacher's batch, checks), the pooling's
   backward (``RoIGridSampler.transposed_product``; ``grid_sample``'s backward before cannot be
   told apart from the student's), and the student's own step (forward, losses, backward,
   optimiser step) = the step minus all of those. Each part's time is its own, without the
-  parts it calls.
+  parts it calls. Where the hook matches ROIs on its worker thread (``MimicHook.before_step``),
+  the NMS and the matching are timed there and listed with "[worker thread, overlapped]": they
+  run during the student's forward pass, and the step pays only for "waiting for the worker's
+  ROI matching" (and for sharing the cores).
 
 ``--against-tree PATH`` measures PATH's ``st3d_plugin`` too (PATH holds ``st3d_plugin/`` and
 ``configs/``: a copy of the tree as it was, for a before / after table), ``--against REV``
@@ -49,6 +53,7 @@ import subprocess
 import sys
 import tarfile
 import tempfile
+import threading
 import time
 from collections import defaultdict
 from pathlib import Path
@@ -64,13 +69,16 @@ MAIN_JOB = (1024, 128)  # configs/run/default.yaml SET
 PARTS = ("teacher forward (VFE, scatter, 2-D backbone)",
          "teacher dense head (convs, box decoding)",
          "NMS (select_proposals)",
-         "ROI sampling (sample_rois)",
+         "ROI sampling (match_gt, draw_rois)",
          "ROI pooling, forward (both maps)",
          "ROI head",
          "mimic loss, forward",
          "hook, rest (teacher batch to device, checks)",
          "ROI pooling, backward (in the student's backward pass)",
-         "student's own step (forward, losses, backward, optimiser)")
+         "student's own step (forward, losses, backward, optimiser)",
+         "waiting for the worker's ROI matching")
+STEP_PARTS = PARTS[:9] + PARTS[10:]  # timed inside the step; PARTS[9] is the remainder
+WORKER = " [worker thread, overlapped]"  # a part timed on the hook's worker thread
 
 
 def _nms_setting(text: str) -> Tuple[int, int]:
@@ -136,26 +144,36 @@ def _copy(batch: Dict[str, Any]) -> Dict[str, Any]:
 
 class _Parts:
     """Exclusive seconds of each part of the current step (a part called inside another counts
-    for itself only), from wrappers around the hook's pieces and the teacher's modules."""
+    for itself only), from wrappers around the hook's pieces and the teacher's modules. A part
+    timed on another thread than the step's (the hook's ROI matching worker) is kept apart,
+    under its name plus WORKER: it runs alongside the step's own parts."""
 
     def __init__(self) -> None:
         self.seconds: Dict[str, float] = defaultdict(float)
-        self.hook = 0.0  # MimicHook.losses, inclusive
-        self._stack: List[List[Any]] = []  # [name, start, seconds of nested parts]
+        self.hook = 0.0  # MimicHook.before_step and MimicHook.losses, inclusive
+        self._local = threading.local()  # each thread's [name, start, seconds of nested parts]
+        self._main = threading.get_ident()
 
     def clear(self) -> None:
         self.seconds.clear()
         self.hook = 0.0
 
+    def _stack(self) -> List[List[Any]]:
+        if not hasattr(self._local, "stack"):
+            self._local.stack = []
+        return self._local.stack
+
     def enter(self, name: str) -> None:
-        self._stack.append([name, time.perf_counter(), 0.0])
+        self._stack().append([name, time.perf_counter(), 0.0])
 
     def leave(self) -> float:
-        name, start, nested = self._stack.pop()
+        stack = self._stack()
+        name, start, nested = stack.pop()
         total = time.perf_counter() - start
-        self.seconds[name] += total - nested
-        if self._stack:
-            self._stack[-1][2] += total
+        self.seconds[name if threading.get_ident() == self._main else name + WORKER] += \
+            total - nested
+        if stack:
+            stack[-1][2] += total
         return total
 
     def timed(self, name: str, function: Callable) -> Callable:
@@ -186,6 +204,7 @@ def _instrument(hook: Any, parts: _Parts) -> None:
     import st3d_plugin.distill.roi_pooling as roi_pooling
 
     for attr, name in (("select_proposals", PARTS[2]), ("sample_rois", PARTS[3]),
+                       ("match_gt", PARTS[3]), ("draw_rois", PARTS[3]),
                        ("roi_grid_pool", PARTS[4]), ("roi_mimic_loss", PARTS[6]),
                        ("pooled_distance_loss", PARTS[6]), ("map_mimic_loss", PARTS[6])):
         function = getattr(mimic, attr, None)  # roi_grid_pool: the code before the sampler
@@ -205,6 +224,9 @@ def _instrument(hook: Any, parts: _Parts) -> None:
     else:
         parts.module(PARTS[0], teacher)
     hook.losses = parts.timed("hook", hook.losses)
+    if hasattr(hook, "_collect_pending"):  # the teacher's side started before the forward pass
+        hook.before_step = parts.timed("hook", hook.before_step)
+        hook._collect_pending = parts.timed(PARTS[10], hook._collect_pending)
 
 
 def measure(args: argparse.Namespace) -> Dict[str, Any]:
@@ -271,7 +293,7 @@ def measure(args: argparse.Namespace) -> Dict[str, Any]:
                 if name in split:
                     measured = parts.seconds
                     measured[PARTS[7]] = measured.pop("hook", 0.0)  # the hook's own lines
-                    for part in PARTS[:9]:
+                    for part in STEP_PARTS + tuple(p + WORKER for p in PARTS[2:4]):
                         split[name][part].append(1000 * measured[part])
                     split[name][PARTS[9]].append(
                         1000 * (seconds - parts.hook - measured[PARTS[8]]))
@@ -293,7 +315,9 @@ def _table(result: Dict[str, Any], label: str) -> str:
     lines = [f"{label}: {result['package']}",
              "| part (median ms per step) | " + " | ".join(distill) + " |",
              "|---|" + "---|" * len(distill)]
-    for part in PARTS:
+    rows = [p for p in PARTS + tuple(p + WORKER for p in PARTS[2:4])
+            if p in result["parts_ms"][distill[0]]]  # a tree measured before has fewer
+    for part in rows:
         lines.append(f"| {part} | " + " | ".join(f"{result['parts_ms'][n][part]:.0f}"
                                                  for n in distill) + " |")
     lines.append("| **distillation step** | " + " | ".join(

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import copy
 import math
+import threading
 from pathlib import Path
 from typing import Optional
 
@@ -144,7 +145,7 @@ def test_roi_region_uses_the_teachers_proposals():
     student, teacher = ToyDetector(), ToyDetector()
     hook = hook_for(teacher, SAMPLE_ROI_BY_EACH_CLASS=False)
     batch = make_batch()
-    samples = hook._sample(teacher(batch["teacher"]), batch["gt_boxes"])
+    samples = hook._draw(hook._match(teacher(batch["teacher"]), batch["gt_boxes"]))
     assert samples.rois.shape == (2, 16, 7) and samples.valid.all()
     positive = samples.ious >= 0.55
     assert positive.sum(dim=1).tolist() == [4, 3]
@@ -313,6 +314,56 @@ def test_roi_head_resumes_mid_run_exactly(tmp_path):
                          (resumed.hooks[0].roi_head_, full.hooks[0].roi_head_)):
         for (name, a), b in zip(ours.state_dict().items(), theirs.state_dict().values()):
             assert torch.equal(a, b), name
+
+
+def test_overlapped_roi_matching_equals_the_serial_step():
+    """In the Trainer the teacher runs in before_step and its NMS and matching on a worker
+    thread during the student's forward pass; without before_step (a hook driven by hand)
+    everything runs in losses. Both give the same weights bit for bit, and the same state of
+    torch's generator after the step's random draws; the worker did the matching."""
+    threads = []
+
+    def run(overlapped: bool) -> Trainer:
+        torch.manual_seed(8)
+        hook = hook_for(ToyDetector(), ROI_HEAD=ROI_ON)
+        match = hook._match
+
+        def recorded(*args):
+            threads.append(threading.current_thread().name)
+            return match(*args)
+
+        hook._match = recorded
+        if not overlapped:
+            hook.before_step = lambda batch: None
+        trainer = mimic_trainer(ToyStudent(), [hook], 1, 3)
+        trainer.train()
+        trainer.generator_state = torch.get_rng_state()
+        return trainer
+
+    serial = run(overlapped=False)
+    assert set(threads) == {threading.current_thread().name}
+    threads.clear()
+    overlapped = run(overlapped=True)
+    assert len(threads) == 3 and all(name.startswith("mimic-roi-matching") for name in threads)
+    assert overlapped.hooks[0]._matcher is None  # after_train shut the worker down
+    assert torch.equal(serial.generator_state, overlapped.generator_state)
+    for ours, theirs in ((overlapped.model, serial.model),
+                         (overlapped.hooks[0].roi_head_, serial.hooks[0].roi_head_)):
+        for (name, a), b in zip(ours.state_dict().items(), theirs.state_dict().values()):
+            assert torch.equal(a, b), name
+
+
+def test_matching_errors_surface_in_the_step():
+    """An error on the worker thread is raised by the step that needed it."""
+    torch.manual_seed(9)
+    hook = hook_for(ToyDetector())
+
+    def broken(*args):
+        raise InputError("broken matching")
+
+    hook._match = broken
+    with pytest.raises(InputError, match="broken matching"):
+        mimic_trainer(ToyStudent(), [hook], 1, 2).train()
 
 
 def test_roi_head_loss_reaches_the_student_features():

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from st3d_plugin.ops.iou import boxes_bev_iou
-from st3d_plugin.ops.nms import batched_rotated_nms, rotated_nms
+from st3d_plugin.ops.nms import _top_order, batched_rotated_nms, rotated_nms
 
 
 def boxes(*xs, heading=0.0):
@@ -187,3 +187,18 @@ def test_batched_frames_equal_one_frame_at_a_time():
     kept = batched_rotated_nms(stacked, scores, 0.8, None, 50)
     assert kept[0].tolist() == kept[2].tolist() == rotated_nms(frames[0][0], frames[0][1], 0.8,
                                                                None, 50).tolist()
+
+
+@pytest.mark.parametrize("count", [1, 5, 37, 768, 999, 1000, 1200])
+def test_top_order_is_the_stable_sorts_prefix(count):
+    """The partial sort gives the first ``count`` ranks of the full stable descending sort:
+    with many ties (scores on a coarse grid, so the cut falls inside a tie), with -inf and NaN
+    (the full sort decides, as before), and when ``count`` covers every score."""
+    gen = torch.Generator().manual_seed(count)
+    tied = torch.randint(0, 40, (1000,), generator=gen).float() / 40
+    spread = torch.rand(1000, generator=gen)
+    odd = spread.clone()
+    odd[::7], odd[3::11] = float("nan"), float("-inf")
+    for scores in (tied, spread, odd):
+        full = torch.argsort(scores, descending=True, stable=True)
+        assert torch.equal(_top_order(scores, count), full[:count])

@@ -18,6 +18,7 @@ architecture.
 """
 from __future__ import annotations
 
+from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any, Dict, List, Mapping, NamedTuple, Optional, Sequence, Tuple
 
 import torch
@@ -28,7 +29,8 @@ from st3d_plugin.checks import is_bool, is_int, is_list, is_number
 from st3d_plugin.config import KeyTable, resolve_keys
 from st3d_plugin.distill.roi_head import LightRoIHead
 from st3d_plugin.distill.roi_pooling import RoIGridSampler
-from st3d_plugin.distill.roi_sampler import RoISamples, sample_rois, select_proposals
+from st3d_plugin.distill.roi_sampler import (Proposals, RoISamples, draw_rois, match_gt,
+                                             select_proposals)
 from st3d_plugin.engine.device import batch_to_device
 from st3d_plugin.engine.hooks import HookBase
 from st3d_plugin.errors import InputError
@@ -149,6 +151,15 @@ def map_mimic_loss(teacher_features: torch.Tensor, student_features: torch.Tenso
     return torch.linalg.vector_norm(teacher_features - student_features, dim=1).mean()
 
 
+class _Pending(NamedTuple):
+    """The teacher's side of a step, from ``before_step``: the teacher input it read (to know
+    the batch again), its outputs and the ROI matching under way (None: no ROIs needed)."""
+
+    teacher_input: Any
+    teacher_out: Dict[str, Any]
+    matching: Optional[Future]
+
+
 class MimicHook(HookBase):
     """Adds ``loss_mimic`` (and, with DISTILL.ROI_HEAD.ENABLED, ``loss_roi_cls`` and
     ``loss_roi_reg``) to a training loop.
@@ -175,6 +186,8 @@ class MimicHook(HookBase):
         self.roi_head_: Optional[LightRoIHead] = None
         self.roi_channels_: Optional[int] = None  # the map's channels the head was built for
         self._workspace: Dict[str, torch.Tensor] = {}  # the mimic loss's buffers, kept
+        self._matcher: Optional[ThreadPoolExecutor] = None  # one worker: the ROI matching
+        self._pending: Optional[_Pending] = None  # the teacher's side of the current step
 
     # -- set-up ------------------------------------------------------------------------------
     def before_train(self) -> None:
@@ -214,30 +227,77 @@ class MimicHook(HookBase):
         with torch.inference_mode():
             return self.teacher(teacher_batch)
 
-    def _sample(self, teacher_out: Mapping[str, Any], gt_boxes: torch.Tensor) -> RoISamples:
+    def _needs_samples(self) -> bool:
+        return self.cfg_.MIMIC_REGION == "roi" or self.cfg_.ROI_HEAD.ENABLED
+
+    def _match(self, teacher_out: Mapping[str, Any], gt_boxes: torch.Tensor
+               ) -> Tuple[Proposals, torch.Tensor, torch.Tensor]:
+        """The teacher's proposals after NMS and their best gt: all of the ROI sampling that
+        draws no random number."""
         cfg = self.cfg_
         proposals = select_proposals(teacher_out["batch_box_preds"],
                                      teacher_out["batch_cls_preds"], cfg.NMS_PRE_MAXSIZE,
                                      cfg.NMS_POST_MAXSIZE, cfg.NMS_THRESH)
-        return sample_rois(proposals, gt_boxes, cfg.ROI_PER_IMAGE, cfg.FG_RATIO,
-                           cfg.REG_FG_THRESH, cfg.CLS_BG_THRESH_LO, cfg.HARD_BG_RATIO,
-                           cfg.SAMPLE_ROI_BY_EACH_CLASS)
+        return (proposals, *match_gt(proposals, gt_boxes, cfg.SAMPLE_ROI_BY_EACH_CLASS))
+
+    def _draw(self, matched: Tuple[Proposals, torch.Tensor, torch.Tensor]) -> RoISamples:
+        cfg = self.cfg_
+        return draw_rois(*matched, cfg.ROI_PER_IMAGE, cfg.FG_RATIO, cfg.REG_FG_THRESH,
+                         cfg.CLS_BG_THRESH_LO, cfg.HARD_BG_RATIO)
+
+    def before_step(self, batch: Dict[str, Any]) -> None:
+        """The teacher's forward pass, and its ROI matching started on a worker thread: the
+        NMS and the matching are numpy and small torch operations on one core, so they run
+        while the student's forward pass keeps torch's threads busy (on 2 cores they were a
+        sixth of a plain step with one core idle). :meth:`losses` collects them; the random
+        draws stay there, in the step's order, so a step equals a serial one bit for bit."""
+        if self.cfg_ is None:
+            raise RuntimeError("MimicHook.prepare(device) (or before_train) must run first")
+        self._collect_pending()  # a step that failed before its losses leaves one behind
+        teacher_out = self._teacher_forward(batch, self.trainer.context.device)
+        matching = None
+        if self._needs_samples():
+            if self._matcher is None:
+                self._matcher = ThreadPoolExecutor(max_workers=1,
+                                                   thread_name_prefix="mimic-roi-matching")
+            matching = self._matcher.submit(self._match, teacher_out, batch["gt_boxes"])
+        self._pending = _Pending(batch.get("teacher"), teacher_out, matching)
+
+    def _collect_pending(self) -> Optional["_Pending"]:
+        """The pending teacher side, its matching finished (so no worker outlives its step)."""
+        pending, self._pending = self._pending, None
+        if pending is not None and pending.matching is not None:
+            pending.matching.exception()  # waits; an error is raised where it is used
+        return pending
+
+    def after_train(self) -> None:
+        self._collect_pending()
+        if self._matcher is not None:
+            self._matcher.shutdown(wait=True)
+            self._matcher = None
 
     def losses(self, batch: Dict[str, Any]) -> Dict[str, torch.Tensor]:
-        """``loss_mimic`` = LOSS_WEIGHT * L_m from the student's already computed batch."""
+        """``loss_mimic`` = LOSS_WEIGHT * L_m from the student's already computed batch (the
+        teacher's side from :meth:`before_step` when it ran for this batch, else here)."""
         if self.cfg_ is None:
             raise RuntimeError("MimicHook.prepare(device) (or before_train) must run first")
         cfg = self.cfg_
         student = batch["spatial_features_2d"]
-        teacher_out = self._teacher_forward(batch, student.device)
+        pending = self._collect_pending()
+        if pending is not None and pending.teacher_input is batch.get("teacher"):
+            teacher_out = pending.teacher_out
+            matched = pending.matching.result() if pending.matching is not None else None
+        else:
+            teacher_out = self._teacher_forward(batch, student.device)
+            matched = (self._match(teacher_out, batch["gt_boxes"]) if self._needs_samples()
+                       else None)
         teacher = teacher_out["spatial_features_2d"].detach()
         if teacher.shape != student.shape:
             raise InputError(f"teacher spatial_features_2d {tuple(teacher.shape)} should have "
                              f"the student's shape {tuple(student.shape)}: distillation needs "
                              "the same BEV map (same architecture and voxel grid)")
         gt_boxes = batch["gt_boxes"]
-        needs_samples = cfg.MIMIC_REGION == "roi" or cfg.ROI_HEAD.ENABLED
-        samples = self._sample(teacher_out, gt_boxes) if needs_samples else None
+        samples = self._draw(matched) if matched is not None else None
         geometry = bev_geometry(batch, self.point_cloud_range, self.voxel_size)
 
         def sampler(rois: torch.Tensor) -> RoIGridSampler:

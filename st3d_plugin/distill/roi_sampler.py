@@ -151,14 +151,27 @@ def sample_rois(proposals: Proposals, gt_boxes: torch.Tensor, roi_per_image: int
                 fg_ratio: float, reg_fg_thresh: float, cls_bg_thresh_lo: float,
                 hard_bg_ratio: float, sample_by_each_class: bool) -> RoISamples:
     """``roi_per_image`` ROIs per frame from ``proposals`` against (B, M, 8) ``gt_boxes``
-    (extra columns before the class, e.g. velocities, are dropped)."""
+    (extra columns before the class, e.g. velocities, are dropped): :func:`match_gt`, then
+    :func:`draw_rois`."""
+    all_overlaps, all_matched = match_gt(proposals, gt_boxes, sample_by_each_class)
+    return draw_rois(proposals, all_overlaps, all_matched, roi_per_image, fg_ratio,
+                     reg_fg_thresh, cls_bg_thresh_lo, hard_bg_ratio)
+
+
+@torch.no_grad()
+def draw_rois(proposals: Proposals, all_overlaps: torch.Tensor, all_matched: torch.Tensor,
+              roi_per_image: int, fg_ratio: float, reg_fg_thresh: float,
+              cls_bg_thresh_lo: float, hard_bg_ratio: float) -> RoISamples:
+    """The random half of :func:`sample_rois`: ``roi_per_image`` ROIs per frame drawn from
+    ``proposals`` with their :func:`match_gt` result (``all_overlaps`` (B, P), ``all_matched``
+    (B, P, 8)). Apart so that the matching, which draws nothing, can run elsewhere while the
+    draws stay in the caller's order on torch's global generator."""
     batch = proposals.boxes.shape[0]
     rois = proposals.boxes.new_zeros(batch, roi_per_image, 7)
     labels = proposals.labels.new_zeros(batch, roi_per_image)
     ious = rois.new_zeros(batch, roi_per_image)
     gt_of_rois = rois.new_zeros(batch, roi_per_image, 8)
     valid = torch.zeros(batch, roi_per_image, dtype=torch.bool, device=rois.device)
-    all_overlaps, all_matched = match_gt(proposals, gt_boxes, sample_by_each_class)
     for frame in range(batch):
         mask = proposals.valid[frame]
         if not bool(mask.any()):

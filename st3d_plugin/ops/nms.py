@@ -122,14 +122,8 @@ def batched_rotated_nms(boxes: Union[torch.Tensor, Sequence[torch.Tensor]],
         if frame_boxes.shape[0] != frame_scores.shape[0]:
             raise ValueError(f"boxes has {frame_boxes.shape[0]} rows but scores has "
                              f"{frame_scores.shape[0]}")
-    if isinstance(scores, torch.Tensor) and scores.dim() == 2:
-        orders = list(torch.argsort(scores, dim=1, descending=True, stable=True))
-    else:
-        orders = [torch.argsort(frame_scores, descending=True, stable=True)
-                  for frame_scores in scores]
-    if pre_max_size is not None:
-        orders = [order[:pre_max_size] for order in orders]
-    frames = [_Ranked(frame_boxes.detach(), order) for frame_boxes, order in zip(boxes, orders)]
+    frames = [_Ranked(frame_boxes.detach(), frame_scores.detach(), pre_max_size)
+              for frame_boxes, frame_scores in zip(boxes, scores)]
     limit = None if post_max_size is None else int(post_max_size)
     kept = [np.zeros(0, dtype=np.int64) for _ in frames]
     start = [0] * len(frames)
@@ -137,11 +131,11 @@ def batched_rotated_nms(boxes: Union[torch.Tensor, Sequence[torch.Tensor]],
     # 1.5 times the boxes it may keep settles most frames in one round; later blocks grow
     block = _BLOCK if limit is None else max(min(limit + limit // 2, _BLOCK), 16)
     while True:
-        active = [f for f, order in enumerate(orders) if start[f] < len(order)
+        active = [f for f, frame in enumerate(frames) if start[f] < frame.count
                   and (limit is None or len(kept[f]) < limit)]
         if not active:
             break
-        blocks = [range(start[f], min(start[f] + block, len(orders[f]))) for f in active]
+        blocks = [range(start[f], min(start[f] + block, frames[f].count)) for f in active]
         settled = _settle([frames[f] for f in active], [kept[f] for f in active], blocks,
                           iou_threshold, _MAX_PAIRS if block > 1 else None)
         if settled is None:
@@ -151,24 +145,48 @@ def batched_rotated_nms(boxes: Union[torch.Tensor, Sequence[torch.Tensor]],
             kept[f] = np.concatenate([kept[f], new])
             start[f] = rows.stop
         block = min(2 * block, _BLOCK)
-    out = []
-    for order, ranks in zip(orders, kept):
-        if limit is not None:
-            ranks = ranks[:limit]
-        out.append(order[torch.as_tensor(ranks, dtype=torch.long, device=order.device)])
-    return out
+    return [frame.rows(ranks if limit is None else ranks[:limit])
+            for frame, ranks in zip(frames, kept)]
+
+
+def _top_order(scores: torch.Tensor, count: int) -> torch.Tensor:
+    """The first ``count`` entries of ``argsort(scores, descending=True, stable=True)``
+    without sorting all of them: the scores at or above the ``count``-th largest, sorted
+    stably in index order, hold exactly that prefix (ties at the cut included)."""
+    if count >= len(scores) or not bool(torch.isfinite(scores).all()):  # NaN: as argsort does
+        return torch.argsort(scores, descending=True, stable=True)[:count]
+    cut = torch.topk(scores, count, sorted=False).values.min()
+    candidates = torch.nonzero(scores >= cut).view(-1)
+    return candidates[torch.argsort(scores[candidates], descending=True, stable=True)][:count]
 
 
 class _Ranked:
-    """A frame's boxes in score order, gathered on demand (a round needs only some)."""
+    """A frame's boxes in score order (the top ``pre_max_size``, None: all), the order sorted
+    as far as the ranks asked for so far (a frame of the paper's 9000 -> 512 reads its first
+    768 of 12 800 boxes: a fifth of the time of the full sort) and the boxes gathered on
+    demand."""
 
-    def __init__(self, boxes: torch.Tensor, order: torch.Tensor) -> None:
-        self.boxes, self.order = boxes, order
+    def __init__(self, boxes: torch.Tensor, scores: torch.Tensor,
+                 pre_max_size: Optional[int]) -> None:
+        self.boxes, self.scores = boxes, scores
+        self.count = len(scores) if pre_max_size is None else min(int(pre_max_size), len(scores))
+        self._order = torch.zeros(0, dtype=torch.long, device=scores.device)
+
+    def _order_to(self, stop: int) -> torch.Tensor:
+        if len(self._order) < stop:  # at least double: a frame extends its order rarely
+            self._order = _top_order(self.scores, min(max(stop, 2 * len(self._order)),
+                                                      self.count))
+        return self._order
+
+    def rows(self, ranks: np.ndarray) -> torch.Tensor:
+        """The rows in ``boxes`` of these ranks (0: the best score)."""
+        stop = int(ranks.max()) + 1 if len(ranks) else 0
+        return self._order_to(stop).index_select(
+            0, torch.as_tensor(ranks, dtype=torch.long, device=self.scores.device))
 
     def take(self, ranks: np.ndarray) -> torch.Tensor:
-        """The boxes of these ranks (0: the best score)."""
-        rows = self.order.index_select(0, torch.as_tensor(ranks, device=self.order.device))
-        return self.boxes.index_select(0, rows)
+        """The boxes of these ranks."""
+        return self.boxes.index_select(0, self.rows(ranks))
 
 
 def rotated_nms(boxes: torch.Tensor, scores: torch.Tensor, iou_threshold: float,
