@@ -18,8 +18,9 @@ source, as `st3d-ld run` simulates it), batch 4, 2 torch threads (`st3d-ld run`'
   about 30 ms more (its teacher's forward pass mostly: the memory the plain step left); the
   median ms per step of each, and the ratio distillation / plain;
 - the distillation steps' parts, timed inside those same steps: the teacher's forward pass
-  (VFE, scatter, 2-D backbone), its dense head (convs and box decoding: the proposals), NMS
-  (``select_proposals``), ROI sampling (``sample_rois``; ``match_gt`` and ``draw_rois``
+  (VFE, scatter, 2-D backbone), its dense head (convs, and the decoding of every anchor's box
+  where the head decodes eagerly; a head that decodes on demand, as ``MimicHook.prepare`` sets
+  it, decodes the few boxes the NMS reads inside the NMS), NMS (``select_proposals``), ROI sampling (``sample_rois``; ``match_gt`` and ``draw_rois``
   after), ROI pooling (both maps, forward:
   ``roi_grid_pool`` before, ``RoIGridSampler`` after), the ROI head (when --roi-head), the
   mimic loss (forward), the hook's rest (moving the teacher's batch, checks), the pooling's
@@ -67,7 +68,7 @@ DEFAULT_CONFIG = REPO / "configs" / "st3d" / "ld.yaml"  # the main job's LD row
 PAPER = (9000, 512)
 MAIN_JOB = (1024, 128)  # configs/run/default.yaml SET
 PARTS = ("teacher forward (VFE, scatter, 2-D backbone)",
-         "teacher dense head (convs, box decoding)",
+         "teacher dense head (convs, eager box decoding)",
          "NMS (select_proposals)",
          "ROI sampling (match_gt, draw_rois)",
          "ROI pooling, forward (both maps)",

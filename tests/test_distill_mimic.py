@@ -204,12 +204,24 @@ class ToyStudent(ToyDetector):
         return {"loss_cls": batch["batch_cls_preds"].pow(2).mean()}
 
 
+class NumpyGtStudent(ToyStudent):
+    """A student fed as pcdet's models are: gt_boxes arrive as numpy and become a tensor in
+    forward (load_data_to_gpu), after the hooks' before_step."""
+
+    def forward(self, batch: dict) -> dict:
+        batch["gt_boxes"] = torch.from_numpy(batch["gt_boxes"]).float()
+        return super().forward(batch)
+
+
 def mimic_trainer(student: nn.Module, hooks: list, epochs: int, steps: int,
                   ckpt_dir: Optional[Path] = None, cfg: dict = SGD_CFG, **kwargs) -> Trainer:
-    """The engine's Trainer on ``steps`` paired toy batches per epoch."""
+    """The engine's Trainer on ``steps`` paired toy batches per epoch (gt_boxes as numpy for
+    a NumpyGtStudent)."""
     optimizer = build_optimizer(student, cfg)
     scheduler = build_scheduler(optimizer, steps, epochs, cfg)
     batches = [make_batch(student_seed=i, teacher_seed=i + 100) for i in range(steps)]
+    if isinstance(student, NumpyGtStudent):
+        batches = [{**batch, "gt_boxes": batch["gt_boxes"].numpy()} for batch in batches]
     return Trainer(student, optimizer, scheduler, batches, epochs, ckpt_dir=ckpt_dir,
                    hooks=hooks, progress=False, precise_bn_batches=0, **kwargs)
 
@@ -316,11 +328,13 @@ def test_roi_head_resumes_mid_run_exactly(tmp_path):
             assert torch.equal(a, b), name
 
 
-def test_overlapped_roi_matching_equals_the_serial_step():
+@pytest.mark.parametrize("student_type", [ToyStudent, NumpyGtStudent])
+def test_overlapped_roi_matching_equals_the_serial_step(student_type):
     """In the Trainer the teacher runs in before_step and its NMS and matching on a worker
     thread during the student's forward pass; without before_step (a hook driven by hand)
     everything runs in losses. Both give the same weights bit for bit, and the same state of
-    torch's generator after the step's random draws; the worker did the matching."""
+    torch's generator after the step's random draws; the worker did the matching. Also when
+    gt_boxes are still numpy in before_step (a pcdet batch)."""
     threads = []
 
     def run(overlapped: bool) -> Trainer:
@@ -335,7 +349,7 @@ def test_overlapped_roi_matching_equals_the_serial_step():
         hook._match = recorded
         if not overlapped:
             hook.before_step = lambda batch: None
-        trainer = mimic_trainer(ToyStudent(), [hook], 1, 3)
+        trainer = mimic_trainer(student_type(), [hook], 1, 3)
         trainer.train()
         trainer.generator_state = torch.get_rng_state()
         return trainer
@@ -365,6 +379,30 @@ def test_matching_errors_surface_in_the_step():
     with pytest.raises(InputError, match="broken matching"):
         mimic_trainer(ToyStudent(), [hook], 1, 2).train()
 
+
+
+def test_third_party_loop_with_before_step_equals_losses_alone():
+    """docs/distillation.md's loop outside the engine (no Trainer bound): before_step, the
+    student's forward, losses, after_train; the same losses and gradients as losses alone."""
+
+    def run(with_before_step: bool):
+        torch.manual_seed(4)
+        student, hook = ToyStudent(), hook_for(ToyDetector())
+        grads = []
+        for seed in range(3):
+            batch = make_batch(student_seed=seed, teacher_seed=seed + 100)
+            if with_before_step:
+                hook.before_step(batch)
+            loss = hook.losses(student(batch))["loss_mimic"]
+            student.zero_grad()
+            loss.backward()
+            grads.append((loss.detach(), student.backbone[0].weight.grad.clone()))
+        hook.after_train()
+        assert hook._matcher is None
+        return grads
+
+    for (loss_a, grad_a), (loss_b, grad_b) in zip(run(True), run(False)):
+        assert torch.equal(loss_a, loss_b) and torch.equal(grad_a, grad_b)
 
 def test_roi_head_loss_reaches_the_student_features():
     student = ToyDetector()

@@ -14,11 +14,13 @@ import torch
 
 from models_synthetic import synthetic_batch, tiny_config, tiny_dataset
 from st3d_plugin.distill.mimic import MimicHook
+from st3d_plugin.distill.roi_sampler import select_proposals
 from st3d_plugin.engine.checkpoint import load_checkpoint
 from st3d_plugin.engine.optimization import IterationSchedule
 from st3d_plugin.engine.trainer import Trainer
 from st3d_plugin.models.build import build_detector
 from st3d_plugin.models.detector import count_parameters
+from st3d_plugin.models.fold import fold_batchnorm
 
 INPUT_KEYS = ("points", "voxels", "voxel_coords", "voxel_num_points", "batch_size", "gt_boxes")
 FAST = {"NMS_PRE_MAXSIZE": 300, "NMS_POST_MAXSIZE": 64, "ROI_PER_IMAGE": 32}
@@ -86,3 +88,52 @@ def test_trained_student_is_a_plain_pointpillars(tmp_path):
         ours, theirs = student.eval()(dict(probe)), fresh.eval()(dict(probe))
     for key in ("spatial_features_2d", "batch_box_preds", "batch_cls_preds"):
         torch.testing.assert_close(ours[key], theirs[key], rtol=0, atol=0)
+
+
+def test_overlapped_step_equals_the_serial_step(tmp_path):
+    """The Trainer's distillation step (teacher in before_step, NMS and matching on the hook's
+    worker thread during the student's forward pass) trains PointPillars to the same weights,
+    bit for bit, as the same steps with everything in losses, at the paper's NMS settings."""
+    start, teacher = detector(), detector()
+
+    def train(overlapped: bool) -> torch.nn.Module:
+        torch.manual_seed(3)
+        student = copy.deepcopy(start)
+        hook = MimicHook(copy.deepcopy(teacher), {"ROI_PER_IMAGE": 32})
+        if not overlapped:
+            hook.before_step = lambda batch: None
+        optimizer = torch.optim.Adam(student.parameters(), lr=1e-3)
+        schedule = IterationSchedule(optimizer, lambda step: (1e-3, None))
+        loader = [paired_batch(30 + i, 40 + i) for i in range(3)]
+        Trainer(student, optimizer, schedule, loader, 1, ckpt_dir=tmp_path / str(overlapped),
+                hooks=[hook], progress=False, precise_bn_batches=0).train()
+        return student
+
+    serial, overlapped = train(False), train(True)
+    for (name, a), b in zip(overlapped.state_dict().items(), serial.state_dict().values()):
+        assert torch.equal(a, b), name
+
+
+def test_prepared_teacher_proposals_equal_those_of_the_eager_decoding():
+    """prepare() makes the teacher's head decode on demand; the proposals its NMS selects from
+    those boxes are the ones of the fully decoded batch, at the paper's NMS settings."""
+    teacher = detector()
+    eager_teacher = copy.deepcopy(teacher)
+    hook = MimicHook(teacher, {})
+    hook.prepare(torch.device("cpu"))
+    assert teacher.dense_head.decode_in_eval is False
+    batch = paired_batch(5, 6)["teacher"]
+    with torch.no_grad():
+        lazy = teacher(dict(batch))
+        eager_teacher.eval()
+        fold_batchnorm(eager_teacher)
+        eager = eager_teacher(dict(batch))
+    assert "batch_box_preds" not in lazy
+    torch.testing.assert_close(lazy["batch_cls_preds"], eager["batch_cls_preds"], rtol=0, atol=0)
+    settings = (9000, 512, 0.8)
+    ours = select_proposals(teacher.dense_head.frame_boxes(lazy), lazy["batch_cls_preds"],
+                            *settings)
+    theirs = select_proposals(eager["batch_box_preds"], eager["batch_cls_preds"], *settings)
+    assert ours.valid.sum() > 0
+    for a, b in zip(ours, theirs):
+        assert torch.equal(a, b)

@@ -111,6 +111,29 @@ def test_state_dict_round_trip_gives_identical_outputs(batch, tmp_path):
         assert torch.equal(a[key], b[key]), key
 
 
+def test_boxes_decoded_on_demand_equal_the_eager_decoding(batch):
+    """With decode_in_eval False an eval forward leaves batch_box_preds out; FrameBoxes then
+    gives any rows of a frame, in any order, bit for bit as the eager decoding has them, and
+    post_process decodes what it needs itself."""
+    torch.manual_seed(0)
+    model = build_detector(tiny_config(True).MODEL, 1, tiny_dataset()).eval()
+    with torch.no_grad():
+        eager = model(dict(batch))
+        model.dense_head.decode_in_eval = False
+        lazy = model(dict(batch))
+    assert "batch_box_preds" not in lazy
+    frames = model.dense_head.frame_boxes(lazy)
+    assert len(frames) == 2 and frames[0].shape == (3200, 7)
+    rows = torch.randperm(3200, generator=torch.Generator().manual_seed(1))[:500]
+    for frame, boxes in enumerate(frames):
+        assert torch.equal(boxes.index_select(0, rows), eager["batch_box_preds"][frame, rows])
+    with pytest.raises(ValueError, match="dim 1"):
+        frames[0].index_select(1, rows)
+    for ours, theirs in zip(model.post_process(lazy), model.post_process(eager)):
+        for key in theirs:
+            assert torch.equal(ours[key], theirs[key]), key
+
+
 def test_shipped_configs_build():
     root = CONFIG.parent
     for name, grid, anchors in [("pointpillar.yaml", (160, 160, 1), 80 * 80 * 2),

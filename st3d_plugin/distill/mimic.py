@@ -18,6 +18,9 @@ architecture.
 """
 from __future__ import annotations
 
+import os
+import sys
+import threading
 from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any, Dict, List, Mapping, NamedTuple, Optional, Sequence, Tuple
 
@@ -151,6 +154,19 @@ def map_mimic_loss(teacher_features: torch.Tensor, student_features: torch.Tenso
     return torch.linalg.vector_norm(teacher_features - student_features, dim=1).mean()
 
 
+def _lowest_priority() -> None:
+    """The calling thread at the lowest CPU priority (Linux: niceness is per thread): the ROI
+    matching then runs on the cycles torch's threads leave idle and takes few from them (it
+    costs the student's step about half as much as at equal priority; measured in
+    benchmarks/bench_distill_cost.py); it still gets a whole core while the step waits for it.
+    Elsewhere the priority is left alone, as a process-wide call would lower the process."""
+    if sys.platform.startswith("linux"):
+        try:
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 19)
+        except OSError:  # a sandbox without setpriority: equal priority, still correct
+            pass
+
+
 class _Pending(NamedTuple):
     """The teacher's side of a step, from ``before_step``: the teacher input it read (to know
     the batch again), its outputs and the ROI matching under way (None: no ROIs needed)."""
@@ -171,8 +187,9 @@ class MimicHook(HookBase):
     channel count sizes it) and handed to ``add_trainable``: the trainer puts it in its
     optimiser, so it is clipped, scheduled and averaged over DDP ranks with the student. Outside
     the engine's ``Trainer``, call ``prepare(device)`` once, add ``losses(batch)`` after the
-    student's forward pass and, with the ROI head, add ``roi_head_``'s parameters to your
-    optimiser after the first call.
+    student's forward pass (``before_step(batch)`` before it overlaps the teacher's ROI matching
+    with that pass; ``after_train()`` then stops its worker) and, with the ROI head, add
+    ``roi_head_``'s parameters to your optimiser after the first call.
     """
 
     def __init__(self, teacher: nn.Module, cfg: Optional[Mapping], *,
@@ -183,6 +200,7 @@ class MimicHook(HookBase):
         self.point_cloud_range = point_cloud_range
         self.voxel_size = voxel_size
         self.cfg_: Optional[EasyDict] = None
+        self.device_: Optional[torch.device] = None  # prepare's: where the teacher runs
         self.roi_head_: Optional[LightRoIHead] = None
         self.roi_channels_: Optional[int] = None  # the map's channels the head was built for
         self._workspace: Dict[str, torch.Tensor] = {}  # the mimic loss's buffers, kept
@@ -195,11 +213,16 @@ class MimicHook(HookBase):
 
     def prepare(self, device: torch.device) -> None:
         """Check the config, freeze the teacher (its BatchNorms folded into the layers before
-        them: the same function, a tenth less work) and move it to ``device``."""
+        them: the same function, a tenth less work; a dense head that can decode on demand
+        set to, so the NMS decodes only the boxes it reads) and move it to ``device``."""
         self.cfg_ = resolve_distill_config(self.cfg)
+        self.device_ = torch.device(device)
         self.teacher.to(device)
         self.teacher.eval()
         fold_batchnorm(self.teacher)
+        head = getattr(self.teacher, "dense_head", None)
+        if hasattr(head, "frame_boxes"):  # the NMS decodes the few boxes it reads (FrameBoxes)
+            head.decode_in_eval = False
         for param in self.teacher.parameters():
             param.requires_grad_(False)
 
@@ -235,8 +258,10 @@ class MimicHook(HookBase):
         """The teacher's proposals after NMS and their best gt: all of the ROI sampling that
         draws no random number."""
         cfg = self.cfg_
-        proposals = select_proposals(teacher_out["batch_box_preds"],
-                                     teacher_out["batch_cls_preds"], cfg.NMS_PRE_MAXSIZE,
+        boxes = teacher_out.get("batch_box_preds")
+        if boxes is None:  # a head that decodes on demand (prepare)
+            boxes = self.teacher.dense_head.frame_boxes(teacher_out)
+        proposals = select_proposals(boxes, teacher_out["batch_cls_preds"], cfg.NMS_PRE_MAXSIZE,
                                      cfg.NMS_POST_MAXSIZE, cfg.NMS_THRESH)
         return (proposals, *match_gt(proposals, gt_boxes, cfg.SAMPLE_ROI_BY_EACH_CLASS))
 
@@ -254,13 +279,18 @@ class MimicHook(HookBase):
         if self.cfg_ is None:
             raise RuntimeError("MimicHook.prepare(device) (or before_train) must run first")
         self._collect_pending()  # a step that failed before its losses leaves one behind
-        teacher_out = self._teacher_forward(batch, self.trainer.context.device)
+        device = self.device_
+        teacher_out = self._teacher_forward(batch, device)
         matching = None
         if self._needs_samples():
             if self._matcher is None:
                 self._matcher = ThreadPoolExecutor(max_workers=1,
-                                                   thread_name_prefix="mimic-roi-matching")
-            matching = self._matcher.submit(self._match, teacher_out, batch["gt_boxes"])
+                                                   thread_name_prefix="mimic-roi-matching",
+                                                   initializer=_lowest_priority)
+            # a pcdet batch still holds numpy here (its model converts it in forward); match_gt
+            # casts to the proposals' dtype, so the gt compares as the converted one would
+            gt_boxes = torch.as_tensor(batch["gt_boxes"], device=device)
+            matching = self._matcher.submit(self._match, teacher_out, gt_boxes)
         self._pending = _Pending(batch.get("teacher"), teacher_out, matching)
 
     def _collect_pending(self) -> Optional["_Pending"]:

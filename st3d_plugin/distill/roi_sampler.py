@@ -21,10 +21,11 @@ Randomness uses torch's global generator, which the engine checkpoints, so resum
 """
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import NamedTuple, Sequence, Union
 
 import torch
 
+from st3d_plugin.models.anchor_head import FrameBoxes
 from st3d_plugin.ops.iou import (bev_circles_overlap, bev_iou_tight_upper_bound,
                                  paired_boxes_iou3d)
 from st3d_plugin.ops.nms import batched_rotated_nms
@@ -54,20 +55,24 @@ class RoISamples(NamedTuple):
 
 
 @torch.no_grad()
-def select_proposals(batch_box_preds: torch.Tensor, batch_cls_preds: torch.Tensor,
-                     nms_pre_maxsize: int, nms_post_maxsize: int, nms_thresh: float) -> Proposals:
-    """Class-agnostic rotated NMS per frame over a detector's decoded (B, A, 7+) boxes and
-    (B, A, K) class scores (raw or normalised: only their order matters)."""
-    batch = batch_box_preds.shape[0]
-    boxes = batch_box_preds.new_zeros(batch, nms_post_maxsize, 7)
+def select_proposals(batch_box_preds: Union[torch.Tensor, Sequence[FrameBoxes]],
+                     batch_cls_preds: torch.Tensor, nms_pre_maxsize: int, nms_post_maxsize: int,
+                     nms_thresh: float) -> Proposals:
+    """Class-agnostic rotated NMS per frame over a detector's decoded (B, A, 7+) boxes, or
+    each frame's boxes decoded on demand (FrameBoxes), and (B, A, K) class scores (raw or
+    normalised: only their order matters)."""
+    batch = batch_cls_preds.shape[0]
+    boxes = batch_cls_preds.new_zeros(batch, nms_post_maxsize, 7)
     labels = torch.zeros(batch, nms_post_maxsize, dtype=torch.long, device=boxes.device)
     valid = torch.zeros(batch, nms_post_maxsize, dtype=torch.bool, device=boxes.device)
     scores, classes = batch_cls_preds.max(dim=-1)
-    kept = batched_rotated_nms(batch_box_preds[..., :7], scores, nms_thresh,
+    frames = (list(batch_box_preds[..., :7]) if isinstance(batch_box_preds, torch.Tensor)
+              else list(batch_box_preds))
+    kept = batched_rotated_nms(frames, scores, nms_thresh,
                                pre_max_size=nms_pre_maxsize, post_max_size=nms_post_maxsize)
     for frame, keep in enumerate(kept):
         count = keep.numel()
-        boxes[frame, :count] = batch_box_preds[frame, keep, :7]
+        boxes[frame, :count] = frames[frame].index_select(0, keep)[:, :7]
         labels[frame, :count] = classes[frame, keep] + 1
         valid[frame, :count] = True
     return Proposals(boxes, labels, valid)

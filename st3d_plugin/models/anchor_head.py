@@ -10,7 +10,7 @@ Everything the losses need comes from the batch dict (no state is kept between f
 from __future__ import annotations
 
 import math
-from typing import Dict, Optional, Sequence, Tuple
+from typing import Dict, List, Optional, Sequence, Tuple
 
 import torch
 import torch.nn.functional as F
@@ -111,6 +111,9 @@ class AnchorHeadSingle(nn.Module):
         prior = 0.01
         nn.init.constant_(self.conv_cls.bias, -math.log((1 - prior) / prior))
         nn.init.normal_(self.conv_box.weight, mean=0.0, std=0.001)
+        # False: an eval-mode forward leaves batch_box_preds out, for a reader that decodes only
+        # the anchors it needs (FrameBoxes; the distillation teacher's NMS reads ~800 of 12 800)
+        self.decode_in_eval = True
 
     @property
     def target_assigner(self) -> AnchorTargetAssigner:
@@ -139,9 +142,13 @@ class AnchorHeadSingle(nn.Module):
             batch["batch_iou_preds"] = iou_preds.view(b, num)
         batch["batch_cls_preds"] = cls_preds.view(b, num, self.num_class).float()
         batch["cls_preds_normalized"] = False
-        if not self.training:  # training needs only the matched anchors' boxes (the IoU loss)
-            batch["batch_box_preds"] = self.decode(batch)
+        if not self.training and self.decode_in_eval:  # training needs only the matched
+            batch["batch_box_preds"] = self.decode(batch)  # anchors' boxes (the IoU loss)
         return batch
+
+    def frame_boxes(self, batch: Dict) -> List["FrameBoxes"]:
+        """Each frame's boxes of a forwarded ``batch``, decoded on demand (FrameBoxes)."""
+        return [FrameBoxes(self, batch, frame) for frame in range(batch["box_preds"].shape[0])]
 
     def decode(self, batch: Dict, anchor_index: Optional[torch.Tensor] = None) -> torch.Tensor:
         """Boxes (B, len(anchor_index), 7) of the given anchors (None: all of them, without
@@ -221,3 +228,20 @@ class AnchorHeadSingle(nn.Module):
                    + background.float() / background.sum(dim=1, keepdim=True).clamp(min=1))
         loss = weighted_iou_bce(batch["batch_iou_preds"], target, weights)
         return loss.sum() / labels.shape[0]
+
+
+class FrameBoxes:
+    """One frame's decoded boxes, (num_anchors, 7) as ``batch_box_preds[frame]`` holds them,
+    computed only for the rows asked for (``index_select(0, rows)``, the same values to the
+    bit): a reader of a few hundred of 10^4 anchors skips decoding the rest."""
+
+    def __init__(self, head: AnchorHeadSingle, batch: Dict, frame: int) -> None:
+        self._head = head
+        self._batch = {key: batch[key][frame:frame + 1] for key in ("box_preds", "dir_cls_preds")
+                       if key in batch}
+        self.shape = torch.Size([head.anchors.shape[0], 7])
+
+    def index_select(self, dim: int, rows: torch.Tensor) -> torch.Tensor:
+        if dim != 0:
+            raise ValueError(f"FrameBoxes selects rows (dim 0), not dim {dim}")
+        return self._head.decode(self._batch, rows)[0]

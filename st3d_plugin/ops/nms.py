@@ -114,15 +114,19 @@ def batched_rotated_nms(boxes: Union[torch.Tensor, Sequence[torch.Tensor]],
                         iou_threshold: float, pre_max_size: Optional[int] = None,
                         post_max_size: Optional[int] = None) -> List[torch.Tensor]:
     """:func:`rotated_nms` of each frame: ``boxes[f]`` (N_f, 7+) and ``scores[f]`` (N_f,), a
-    (B, N, 7+) / (B, N) pair of tensors or sequences. One list entry per frame, each as
-    :func:`rotated_nms` returns it; the frames' work is vectorised together."""
+    (B, N, 7+) / (B, N) pair of tensors or sequences. A frame's boxes may also be anything
+    with ``shape`` and ``index_select(0, rows)`` that gives those rows as a tensor (boxes
+    decoded on demand, ``models.anchor_head.FrameBoxes``): only the rows a round reads are
+    asked for. One list entry per frame, each as :func:`rotated_nms` returns it; the frames'
+    work is vectorised together."""
     if len(boxes) != len(scores):
         raise ValueError(f"boxes has {len(boxes)} frames but scores has {len(scores)}")
     for frame_boxes, frame_scores in zip(boxes, scores):
         if frame_boxes.shape[0] != frame_scores.shape[0]:
             raise ValueError(f"boxes has {frame_boxes.shape[0]} rows but scores has "
                              f"{frame_scores.shape[0]}")
-    frames = [_Ranked(frame_boxes.detach(), frame_scores.detach(), pre_max_size)
+    frames = [_Ranked(frame_boxes.detach() if isinstance(frame_boxes, torch.Tensor)
+                      else frame_boxes, frame_scores.detach(), pre_max_size)
               for frame_boxes, frame_scores in zip(boxes, scores)]
     limit = None if post_max_size is None else int(post_max_size)
     kept = [np.zeros(0, dtype=np.int64) for _ in frames]
