@@ -211,3 +211,28 @@ def test_given_teacher_with_its_mode_and_pseudo_target(resumed_run, monkeypatch)
     assert summary["stages"][0]["checkpoint"] == str(teacher)
     assert not (run / "stage_0_source" / "ckpt").exists()
     assert all(r["eval_on"] == "pseudo 16* of the source test split" for r in summary["stages"])
+
+
+def test_ld_and_self_training_must_shift_one_target_alike(tmp_path, monkeypatch, capsys):
+    """The shipped cross-sensor LD + ST3D config shifts its target once for LD's stage
+    evaluation and once for self-training, alike; a config whose two shifts of the same data
+    differ is refused naming both keys, before any training, and one on other data is not
+    compared."""
+    config = Path(__file__).resolve().parents[1] / "configs" / "st3d" / "cross_ld_st3d.yaml"
+    cfg = load_config(config)
+    ld = resolve_ld_config(cfg.LIDAR_DISTILL)
+    progressive.check_target_frame(cfg, ld)  # the shipped config agrees with itself
+    cfg.DATA_CONFIG_TAR.SHIFT_COOR = None
+    with pytest.raises(InputError, match=r"TARGET_SHIFT_COOR=\[0.0, 0.0, -0.26\] and "
+                                         r"DATA_CONFIG_TAR.SHIFT_COOR=\[0.0, 0.0, 0.0\]"):
+        progressive.check_target_frame(cfg, ld)
+    cfg.DATA_CONFIG_TAR.DATA_PATH = "data/another_target"
+    progressive.check_target_frame(cfg, ld)
+    monkeypatch.chdir(tmp_path)
+    argv = ["train", "--cfg_file", str(config), "--set", "DATA_CONFIG_TAR.SHIFT_COOR",
+            "[0.0, 0.0, 0.1]"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert "LIDAR_DISTILL.TARGET_SHIFT_COOR=[0.0, 0.0, -0.26]" in err
+    assert "DATA_CONFIG_TAR.SHIFT_COOR=[0.0, 0.0, 0.1]" in err
+    assert not (tmp_path / "output").exists() or not any((tmp_path / "output").rglob("*.pth"))

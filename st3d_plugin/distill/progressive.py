@@ -103,6 +103,28 @@ def resolve_ld_config(block: Optional[Mapping]) -> EasyDict:
     return out
 
 
+def check_target_frame(cfg: Mapping, ld: Mapping) -> None:
+    """LD's stage evaluation (TARGET_DATA_PATH, TARGET_SHIFT_COOR) and the self-training that
+    follows it in the same config (DATA_CONFIG_TAR: DATA_PATH, SHIFT_COOR) must see one target
+    in one frame: the same data shifted two ways would score the student in one frame and
+    self-train it in another. An InputError naming both keys when they differ."""
+    target = cfg.get("DATA_CONFIG_TAR")
+    if not isinstance(target, Mapping) or ld["TARGET_DATA_PATH"] is None \
+            or target.get("DATA_PATH") is None:
+        return
+    if Path(str(target["DATA_PATH"])).resolve() != Path(str(ld["TARGET_DATA_PATH"])).resolve():
+        return  # another data set: its frame is its own
+
+    def shift(value: Any) -> List[float]:
+        return [0.0, 0.0, 0.0] if value is None else [float(v) for v in value]
+
+    ours, theirs = shift(ld["TARGET_SHIFT_COOR"]), shift(target.get("SHIFT_COOR"))
+    if ours != theirs:
+        raise InputError(f"LIDAR_DISTILL.TARGET_SHIFT_COOR={ours} and DATA_CONFIG_TAR.SHIFT_COOR="
+                         f"{theirs} shift the same target ({target['DATA_PATH']}) differently: "
+                         "set both to the same [dx, dy, dz]")
+
+
 def stages_for_mode(mode: str, source_beams: int) -> Tuple[Stage, ...]:
     """Algorithm 1 toward a mode: halve the beams until the mode's, its point stride last
     (64 -> ``16*``: 32, then 16*)."""
@@ -269,6 +291,7 @@ def run_progressive(cfg: Mapping, run_dir: Path, options: RunOptions) -> Progres
     stage evaluated; the per-stage records also go to summary.json, the table to summary.txt and
     to the results log."""
     ld = resolve_ld_config(cfg.get("LIDAR_DISTILL"))
+    check_target_frame(cfg, ld)
     source_beams, stages = plan_from_config(ld)
     epochs = stage_epochs(ld, len(stages), cfg["OPTIMIZATION"]["NUM_EPOCHS"])
     teacher_stage = None if ld["TEACHER_MODE"] is None else \
