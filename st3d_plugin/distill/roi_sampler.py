@@ -25,10 +25,9 @@ from typing import NamedTuple, Sequence, Union
 
 import torch
 
-from st3d_plugin.models.anchor_head import FrameBoxes
 from st3d_plugin.ops.iou import (bev_circles_overlap, bev_iou_tight_upper_bound,
                                  paired_boxes_iou3d)
-from st3d_plugin.ops.nms import batched_rotated_nms
+from st3d_plugin.ops.nms import LazyBoxes, batched_rotated_nms
 
 
 _MEET_MARGIN = 2e-3  # m added to a proposal's length and width before testing that it meets a gt
@@ -55,12 +54,12 @@ class RoISamples(NamedTuple):
 
 
 @torch.no_grad()
-def select_proposals(batch_box_preds: Union[torch.Tensor, Sequence[FrameBoxes]],
+def select_proposals(batch_box_preds: Union[torch.Tensor, Sequence[LazyBoxes]],
                      batch_cls_preds: torch.Tensor, nms_pre_maxsize: int, nms_post_maxsize: int,
                      nms_thresh: float) -> Proposals:
     """Class-agnostic rotated NMS per frame over a detector's decoded (B, A, 7+) boxes, or
-    each frame's boxes decoded on demand (FrameBoxes), and (B, A, K) class scores (raw or
-    normalised: only their order matters)."""
+    each frame's boxes decoded on demand (LazyBoxes, e.g. a head's FrameBoxes), and (B, A, K)
+    class scores (raw or normalised: only their order matters)."""
     batch = batch_cls_preds.shape[0]
     boxes = batch_cls_preds.new_zeros(batch, nms_post_maxsize, 7)
     labels = torch.zeros(batch, nms_post_maxsize, dtype=torch.long, device=boxes.device)

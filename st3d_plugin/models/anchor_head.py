@@ -231,9 +231,10 @@ class AnchorHeadSingle(nn.Module):
 
 
 class FrameBoxes:
-    """One frame's decoded boxes, (num_anchors, 7) as ``batch_box_preds[frame]`` holds them,
-    computed only for the rows asked for (``index_select(0, rows)``, the same values to the
-    bit): a reader of a few hundred of 10^4 anchors skips decoding the rest."""
+    """One frame's decoded boxes (an ``ops.nms.LazyBoxes``), (num_anchors, 7) as
+    ``batch_box_preds[frame]`` holds them, computed only for the rows asked for
+    (``index_select(0, rows)``, the same values to the bit): a reader of a few hundred of 10^4
+    anchors skips decoding the rest."""
 
     def __init__(self, head: AnchorHeadSingle, batch: Dict, frame: int) -> None:
         self._head = head

@@ -25,7 +25,7 @@ are kept. The result is that of greedy NMS over the full IoU matrix.
 """
 from __future__ import annotations
 
-from typing import List, Optional, Sequence, Union
+from typing import List, Optional, Protocol, Sequence, Union
 
 import numpy as np
 import torch
@@ -36,6 +36,15 @@ _BLOCK = 2048  # most boxes of a frame settled per round (halved while a round h
 _MAX_PAIRS = 1 << 22  # pairs the spatial hash may test in one round
 _BOUND_SLACK = 1e-3  # IoU margin around the threshold: skipped below, the exact IoU within
 _FIXED_POINT_ROUNDS = 64  # then the open boxes are settled one by one
+
+
+class LazyBoxes(Protocol):
+    """A frame's (N, 7+) boxes computed on demand (``models.anchor_head.FrameBoxes``): the NMS
+    asks only for the rows it reads."""
+
+    shape: torch.Size
+
+    def index_select(self, dim: int, rows: torch.Tensor) -> torch.Tensor: ...
 
 
 def _greedy(state: np.ndarray, first: np.ndarray, second: np.ndarray) -> np.ndarray:
@@ -109,16 +118,15 @@ def _settle(frames: List["_Ranked"], kept: List[np.ndarray], blocks: List[range]
     return out
 
 
-def batched_rotated_nms(boxes: Union[torch.Tensor, Sequence[torch.Tensor]],
+def batched_rotated_nms(boxes: Union[torch.Tensor, Sequence[Union[torch.Tensor, LazyBoxes]]],
                         scores: Union[torch.Tensor, Sequence[torch.Tensor]],
                         iou_threshold: float, pre_max_size: Optional[int] = None,
                         post_max_size: Optional[int] = None) -> List[torch.Tensor]:
     """:func:`rotated_nms` of each frame: ``boxes[f]`` (N_f, 7+) and ``scores[f]`` (N_f,), a
-    (B, N, 7+) / (B, N) pair of tensors or sequences. A frame's boxes may also be anything
-    with ``shape`` and ``index_select(0, rows)`` that gives those rows as a tensor (boxes
-    decoded on demand, ``models.anchor_head.FrameBoxes``): only the rows a round reads are
-    asked for. One list entry per frame, each as :func:`rotated_nms` returns it; the frames'
-    work is vectorised together."""
+    (B, N, 7+) / (B, N) pair of tensors or sequences. A frame's boxes may also be
+    :class:`LazyBoxes` (decoded on demand): only the rows a round reads are asked for. One
+    list entry per frame, each as :func:`rotated_nms` returns it; the frames' work is
+    vectorised together."""
     if len(boxes) != len(scores):
         raise ValueError(f"boxes has {len(boxes)} frames but scores has {len(scores)}")
     for frame_boxes, frame_scores in zip(boxes, scores):
@@ -170,7 +178,7 @@ class _Ranked:
     768 of 12 800 boxes: a fifth of the time of the full sort) and the boxes gathered on
     demand."""
 
-    def __init__(self, boxes: torch.Tensor, scores: torch.Tensor,
+    def __init__(self, boxes: Union[torch.Tensor, LazyBoxes], scores: torch.Tensor,
                  pre_max_size: Optional[int]) -> None:
         self.boxes, self.scores = boxes, scores
         self.count = len(scores) if pre_max_size is None else min(int(pre_max_size), len(scores))
