@@ -61,7 +61,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                                    formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--preset", default="default",
                         help="run preset in configs/run/: default (64 -> 16*, about 14 min on "
-                        "2 cores), tiny (tests), benchmark (the full ladder, about 1.5 h a seed), "
+                        "2 cores), tiny (tests), benchmark (the full ladder, about 1 h a seed), "
                         "benchmark_long (the ladder at a longer schedule, for a GPU), ablation (the "
                         "paper's Tables 4-6, variants of the LD row)")
     parser.add_argument("--setting", nargs="+", default=None, metavar="NAME",
