@@ -20,9 +20,9 @@ source, as `st3d-ld run` simulates it), batch 4, 2 torch threads (`st3d-ld run`'
 - the distillation steps' parts, timed inside those same steps: the teacher's forward pass
   (VFE, scatter, 2-D backbone), its dense head (convs, and the decoding of every anchor's box
   where the head decodes eagerly; a head that decodes on demand, as ``MimicHook.prepare`` sets
-  it, decodes the few boxes the NMS reads inside the NMS), NMS (``select_proposals``), ROI sampling (``sample_rois``; ``match_gt`` and ``draw_rois``
-  after), ROI pooling (both maps, forward:
-  ``roi_grid_pool`` before, ``RoIGridSampler`` after), the ROI head (when --roi-head), the
+  it, decodes the few boxes the NMS reads inside the NMS), NMS (``select_proposals``), ROI
+  sampling (``sample_rois``; ``match_gt`` and ``draw_rois`` after), ROI pooling (both maps,
+  forward: ``roi_grid_pool`` before, ``RoIGridSampler`` after), the ROI head (when --roi-head), the
   mimic loss (forward), the hook's rest (moving the teacher's batch, checks), the pooling's
   backward (``RoIGridSampler.transposed_product``; ``grid_sample``'s backward before cannot be
   told apart from the student's), and the student's own step (forward, losses, backward,

@@ -93,7 +93,8 @@ def test_dense_low_threshold_nms_computes_few_exact_pairs(monkeypatch):
     scores = torch.rand(count, generator=generator)
     pairs = []
     exact = nms.paired_boxes_bev_iou
-    monkeypatch.setattr(nms, "paired_boxes_bev_iou", lambda a, b: pairs.append(len(a)) or exact(a, b))
+    monkeypatch.setattr(nms, "paired_boxes_bev_iou",
+                        lambda a, b: pairs.append(len(a)) or exact(a, b))
     kept = rotated_nms(boxes_, scores, 0.01, post_max_size=500)
     assert kept.tolist() == _reference_nms(boxes_, scores, 0.01)[:500]
     assert sum(pairs) < 3000  # the circle test alone left 8385 pairs to compute exactly

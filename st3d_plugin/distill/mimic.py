@@ -156,10 +156,11 @@ def map_mimic_loss(teacher_features: torch.Tensor, student_features: torch.Tenso
 
 def _lowest_priority() -> None:
     """The calling thread at the lowest CPU priority (Linux: niceness is per thread): the ROI
-    matching then runs on the cycles torch's threads leave idle and takes few from them (it
-    costs the student's step about half as much as at equal priority; measured in
-    benchmarks/bench_distill_cost.py); it still gets a whole core while the step waits for it.
-    Elsewhere the priority is left alone, as a process-wide call would lower the process."""
+    matching then runs on the cycles torch's threads leave idle and takes fewer of theirs (in
+    benchmarks/bench_distill_cost.py's rounds, 1.44-1.53x against 1.48-1.58x with the priority
+    left alone by a local edit; docs/distillation.md, Cost); it still gets a whole core while
+    the step waits for it. Elsewhere the priority is left alone, as a process-wide call would
+    lower the process."""
     if sys.platform.startswith("linux"):
         try:
             os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 19)
