@@ -5,8 +5,8 @@
 # (docs/benchmark.md), so about 1 h a seed. Targets: the KITTI-like source thinned to 32,
 # 32*, 16 and 16* (one source model shared by the four), and the cross-sensor pair
 # Waymo-like 64 -> nuScenes-like 32. Rows: the source model on its own val, direct transfer,
-# ST3D, LD, LD + ST3D and the oracle (trained with target labels), over three seeds. Writes docs/benchmark.md and
-# docs/img/benchmark_<setting>.png. Steps resume, so it can run in pieces (--setting NAME,
+# ST3D, LD, LD + ST3D and the oracle (trained with target labels), over three seeds. Writes
+# docs/benchmark.md and docs/img/benchmark_<setting>.png. Steps resume, so it can run in pieces (--setting NAME,
 # --methods NAME, --seeds N); configs/run/benchmark_long.yaml is the longer schedule for a GPU.
 DESCRIPTION: the LiDAR Distillation ladder on the simulator (the main job's CPU-sized schedule)
 SIM_SIZE: small
