@@ -22,5 +22,5 @@ SET:                                             # as configs/run/default.yaml
 STEP_SET:                                        # as configs/run/default.yaml, which says why
   ld: {OPTIMIZATION.LR: 0.001}
   st3d: {SELF_TRAIN.CALIBRATE_BANDS.ENABLED: True}
-  ld_st3d: {SELF_TRAIN.CALIBRATE_BANDS.ENABLED: True}
+  ld_st3d: {SELF_TRAIN.CALIBRATE_BANDS.ENABLED: True, SELF_TRAIN.OPTIMIZATION.LR: 0.0005}
 COST: {TRAIN: 0.08, DISTILL: 0.15, INFER: 0.05}

@@ -28,5 +28,8 @@ STEP_SET:
   # (SELF_TRAIN.CALIBRATE_BANDS, docs/self_training.md): ST3D's 0.6 / 0.2 fit a GPU-trained
   # SECOND-IoU, and the source model and the LD student score differently. No target label.
   st3d: {SELF_TRAIN.CALIBRATE_BANDS.ENABLED: True}
-  ld_st3d: {SELF_TRAIN.CALIBRATE_BANDS.ENABLED: True}
+  # self-training keeps ST3D's ratio to the LR that trained its starting model: ST3D self-trains
+  # at 0.0015 a detector trained at 0.003 (half), so the LD student, fine-tuned at 0.001 above,
+  # at 0.0005 (docs/main_job.md, LD + ST3D against LD)
+  ld_st3d: {SELF_TRAIN.CALIBRATE_BANDS.ENABLED: True, SELF_TRAIN.OPTIMIZATION.LR: 0.0005}
 COST: {TRAIN: 0.08, DISTILL: 0.15, INFER: 0.05}
