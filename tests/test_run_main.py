@@ -39,6 +39,19 @@ def test_shipped_presets_load_and_cover_the_issue():
         load_run_preset("huge")
 
 
+def test_the_ladder_presets_share_the_main_jobs_recipe():
+    """The benchmark's kitti_16s rows are the main job's steps (same SET and STEP_SET), and
+    LD + ST3D self-trains at half the LR that fine-tuned its LD student, as ST3D self-trains at
+    half the source model's LR (configs/run/default.yaml)."""
+    default = load_run_preset("default")
+    for name in ("benchmark", "benchmark_long"):
+        ladder = load_run_preset(name)
+        assert (ladder.overrides, ladder.step_overrides) == \
+            (default.overrides, default.step_overrides), name
+    steps = default.step_overrides
+    assert steps["ld_st3d"]["SELF_TRAIN.OPTIMIZATION.LR"] == steps["ld"]["OPTIMIZATION.LR"] / 2
+
+
 def test_seed_and_setting_options():
     tiny = load_run_preset("tiny")
     assert with_options(tiny, seeds=3).seeds == (0, 1, 2)

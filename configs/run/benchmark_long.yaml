@@ -3,9 +3,9 @@
 # Targets: the KITTI-like source thinned to 32, 32*, 16 and 16* (one source model shared by the
 # four), and the cross-sensor pair Waymo-like 64 -> nuScenes-like 32. Rows: the source model on
 # its own val, direct transfer, ST3D, LD, LD + ST3D and the oracle (trained with target labels),
-# over three seeds. Writes docs/benchmark_long.md and docs/img/benchmark_long_<setting>.png. Cost on 2 free
-# CPU cores from the COST rates below: about 3-4 h per seed (a GPU is far faster); steps resume,
-# so it can run in pieces (--setting NAME, --seeds N).
+# over three seeds. Writes docs/benchmark_long.md and docs/img/benchmark_long_<setting>.png.
+# Cost on 2 free CPU cores from the COST rates below: about 3-4 h per seed (a GPU is far
+# faster); steps resume, so it can run in pieces (--setting NAME, --seeds N).
 DESCRIPTION: the LiDAR Distillation ladder on the simulator (the longer schedule)
 SIM_SIZE: default
 SETTINGS: [kitti_32, kitti_32s, kitti_16, kitti_16s, cross]
