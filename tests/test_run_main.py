@@ -227,13 +227,19 @@ def test_claims_table_and_report(tmp_path):
                       ("LD is far above direct", "cross"): (2.0, 2.0, "yes, every seed"),
                       ("ST3D alone is below di", "kitti_16s"): (3.0, 3.0, "yes, every seed"),
                       ("ST3D alone is above di", "cross"): (4.0, 4.0, "yes, every seed"),
-                      ("LD + ST3D is above LD ", "cross"): (-3.0, 1.0, "mixed")}
+                      ("LD + ST3D is above LD ", "cross"): (-3.0, 1.0, "AP_BEV: no, every "
+                                                                   "seed; AP_3D: yes, every seed")}
     # a gap whose sign changes from seed to seed is not a finding either way
     noisy = _summary("kitti_16s", {"direct": [10.0, 12.0], "ld": [13.0, 11.0]})
     (claim,) = check_claims([noisy])
     assert claim["per_seed"]["AP_3D"] == [3.0, -1.0] and claim["gaps"]["AP_3D"] == 1.0
     assert claim["spread"]["AP_3D"] == pytest.approx(2.828427, abs=1e-6)
     assert claim["agrees"] == "within the seed spread"
+    # one metric robust, the other not: each metric's answer
+    half = _summary("cross", {"ld": [20.0, 20.0], "ld_st3d": [22.0, 21.0]})
+    half["rows"][1]["AP_3D"] = [19.0, 21.0]
+    (claim,) = check_claims([half])
+    assert claim["agrees"] == "AP_BEV: yes, every seed; AP_3D: within the seed spread"
     (one_seed,) = check_claims([_summary("kitti_16s", {"direct": [10.0], "ld": [13.0]})])
     assert one_seed["agrees"] == "yes" and one_seed["spread"]["AP_3D"] is None
     table = format_table(kitti)
@@ -247,7 +253,7 @@ def test_claims_table_and_report(tmp_path):
     assert "| LD + ST3D | 30.00 ± 1.41 | 20.00 ± 1.41 | 1:01 | 1:30 |" in text
     assert report == tmp_path / "benchmark.md"
     assert "across datasets (Waymo -> nuScenes: 20.97 vs 19.12 AP_3D) | cross | -3.00 ± 0.00 | " \
-        "+1.00 ± 0.00 | mixed |" in text
+        "+1.00 ± 0.00 | AP_BEV: no, every seed; AP_3D: yes, every seed |" in text
     for name in ("kitti_16s", "cross"):
         assert (tmp_path / "img" / f"benchmark_{name}.png").stat().st_size > 1000
 

@@ -157,20 +157,25 @@ CLAIMS = (("source_val", "direct", "all", "direct transfer loses much of the sou
 
 
 def _verdict(per_seed: Mapping[str, Sequence[float]]) -> str:
-    """Whether the gaps' signs agree with a finding: "yes" (both metrics positive), "no" (both
-    negative) or "mixed"; with several seeds the gaps are paired by seed (each seed's rows
-    share its source model), "every seed" when each seed says so, and "within the seed spread"
-    when a metric's gap changes sign from seed to seed."""
-    signs = set()
-    for gaps in per_seed.values():
+    """Whether the gaps' signs agree with a finding. One seed: "yes" (both metrics positive),
+    "no" (both negative) or "mixed". Several seeds (gaps paired by seed: each seed's rows share
+    its source model), per metric "yes, every seed", "no, every seed", or "within the seed
+    spread" when its gap changes sign from seed to seed; one answer when both metrics give it,
+    else each metric's ("AP_BEV: yes, every seed; AP_3D: within the seed spread")."""
+    words = {}
+    for label, gaps in per_seed.items():
         seen = {gap > 0 for gap in gaps}
         if len(seen) > 1:
-            return "within the seed spread"
-        signs |= seen
-    if len(signs) > 1:
+            words[label] = "within the seed spread"
+        else:
+            words[label] = ("yes" if seen == {True} else "no") + \
+                (", every seed" if len(gaps) > 1 else "")
+    answers = set(words.values())
+    if len(answers) == 1:
+        return answers.pop()
+    if all(len(gaps) == 1 for gaps in per_seed.values()):
         return "mixed"
-    answer = "yes" if signs == {True} else "no"
-    return answer + (", every seed" if len(next(iter(per_seed.values()))) > 1 else "")
+    return "; ".join(f"{label}: {word}" for label, word in words.items())
 
 
 def check_claims(summaries: Sequence[Mapping[str, Any]]) -> List[Dict[str, Any]]:
