@@ -16,16 +16,11 @@ from st3d_plugin.errors import InputError
 from st3d_plugin.sim.close_range import SCENE_KINDS, simulated_sweep
 from st3d_plugin.sim.lidar import sensor_from_profile
 
-# (profile, scene, sweep) the default labeller still gets wrong, and why
-# (docs/beams_labelling.md, "Where it still fails"): strict, so a fix shows up here
-KNOWN_FAILURES = {
-    ("wide90_128_gradient", "road", 5): "laser 122 (29 returns, 2-3 in the fit's sample) is "
-                                        "fitted into laser 121's line and named missing",
-}
 SPARSE = 20  # a laser with fewer returns in a sweep counts as missing (as in the benchmark)
 # sweep 0 of every profile and scene, and later sweeps that failed before issue 15, item 2:
 # an alias at two ranges (yard 1, narrow_street 7), sparse top lasers merged, named missing or
-# refused (wide90_128_gradient yard 2, 3), ground rings without a firm neighbour (yard 7)
+# refused (wide90_128_gradient yard 2, 3), ground rings without a firm neighbour (yard 7), and
+# a laser of 29 returns merged into its neighbour's line, given back by the profile (road 5)
 CASES = [(name, kind, 0) for name in available_profiles() for kind in SCENE_KINDS] + [
     ("irregular64_offsets", "yard", 1), ("kitti_hdl64e", "yard", 1), ("waymo_top", "yard", 1),
     ("waymo_top", "narrow_street", 7), ("kitti_hdl64e", "yard", 7),
@@ -38,9 +33,7 @@ def _shuffled(points, ring, seed):
     return points[perm], ring[perm]
 
 
-@pytest.mark.parametrize("name, kind, seed", [
-    pytest.param(*case, marks=pytest.mark.xfail(strict=True, reason=KNOWN_FAILURES[case]))
-    if case in KNOWN_FAILURES else case for case in CASES])
+@pytest.mark.parametrize("name, kind, seed", CASES)
 def test_default_labeller_on_every_profile_and_scene(name, kind, seed):
     sensor = sensor_from_profile(name)
     points, ring = _shuffled(*simulated_sweep(sensor, kind, seed), seed)
@@ -89,6 +82,31 @@ def test_real_kitti_sweep_missing_lasers_keeps_their_indices(kitti_sweeps, what)
     np.testing.assert_array_equal(out.missing, np.unique(np.flatnonzero(np.bincount(
         ring, minlength=64) == 0)))
     assert agreement(out.labels, ring) >= 0.999
+
+
+def test_a_sparse_laser_merged_into_its_neighbour_is_given_back():
+    """Returns on the lines of a laser table, labelled as a fit that merged laser 60 (30
+    returns) into laser 59's line and saw nothing of laser 70 but 5 stray returns of laser 69
+    near its line: laser 60 is given back, laser 70 stays missing (fewer than 10 returns)."""
+    from st3d_plugin.beams.labelling import _recover_merged_lasers
+    from st3d_plugin.beams.laser_table import laser_table
+    from st3d_plugin.beams.profiles import load_profile
+
+    table = laser_table(load_profile("wide90_128_gradient"), "wide90_128_gradient")
+    a, b = table.lines()
+    rng = np.random.default_rng(0)
+    count = np.full(table.beams, 200)
+    count[60], count[70] = 30, 0
+    truth = np.repeat(np.arange(table.beams), count)
+    u = rng.uniform(0.02, 0.2, truth.size)
+    v = a[truth] + b[truth] * u + 0.01 * np.diff(a).min() * rng.standard_normal(truth.size)
+    stray = np.flatnonzero(truth == 69)[:5]
+    v[stray] = a[70] + b[70] * u[stray]
+    labels = np.where(truth == 60, 59, truth)
+    out = _recover_merged_lasers(labels, u, v, table)
+    np.testing.assert_array_equal(out, truth)
+    assert np.flatnonzero(np.bincount(out, minlength=table.beams) == 0).tolist() == [70]
+    np.testing.assert_array_equal(_recover_merged_lasers(truth, u, v, table), truth)
 
 
 def test_a_full_sweep_is_labelled_as_by_label_beams(kitti_sweeps):

@@ -25,6 +25,7 @@ __all__ = ["METHODS", "METHOD_ALIASES", "KMeansBeams", "OffsetLineBeams", "Profi
            "ring_beams"]
 
 _SPLIT_RATIO = 0.1  # centres closer than this fraction of the mean spacing split one beam
+_MIN_RECOVERED = 10  # returns on a missing laser's table line that give it back (profiles)
 
 
 class KMeansBeams:
@@ -207,10 +208,53 @@ def label_with_profile(points: np.ndarray, profile: Union[str, os.PathLike, Sens
     check_num_beams(K, points.shape[0], source)
     model = OffsetLineBeams(K, seed=seed, tilt=tilt, fewer_ok=True).fit(points, source)
     fitted = model.predict(points)
-    u, v = model.line_centres(points, fitted)  # every line checked against the table
+    coords = model.line_coords(points)
+    u, v = model.line_centres(points, fitted, coords=coords)  # each line against the table
     index = _match_table(u, v, table, source, where)  # the identity when no laser is missing
-    labels = index.take(fitted)
+    labels = _recover_merged_lasers(index.take(fitted), *coords, table)
     return ProfileLabels(labels, empty_beams(labels, K))
+
+
+def _recover_merged_lasers(labels: np.ndarray, u: np.ndarray, v: np.ndarray,
+                           table: LaserTable) -> np.ndarray:
+    """Give back a laser the fit merged into a neighbour's line. A laser with a few dozen
+    returns has only a few in the fit's sample, too few for a line of its own, so its points
+    go to the nearest fitted line, several beam gaps off them, and the laser reads as missing.
+    The table says where its line is: the points that lie within a quarter laser spacing of a
+    missing laser's table line (shifted as the data of its neighbours are shifted from
+    theirs) and nearer to it than to their own laser's move to it, if at least
+    _MIN_RECOVERED do; a laser that saw nothing gets none (its line holds no points)."""
+    K = table.beams
+    missing = empty_beams(labels, K)
+    if not missing.size:
+        return labels
+    a, b = table.lines()
+    res = v - a.take(labels) - b.take(labels) * u  # off the own laser's table line
+    count = np.bincount(labels, minlength=K)
+    present = np.flatnonzero(count)
+    order = np.lexsort((res, labels))  # by laser, then residual: per-laser medians
+    start = np.cumsum(count) - count
+    shift = np.zeros(K)
+    shift[present] = res.take(order.take(start[present] + count[present] // 2))
+    shift[missing] = np.interp(missing, present, shift[present])
+    spacing = np.diff(a)
+    spacing = np.minimum(np.r_[np.inf, spacing], np.r_[spacing, np.inf])
+    own = np.abs(res - shift.take(labels))
+    loose = np.flatnonzero(own > 0.25 * spacing.take(labels))  # not on their own laser's line
+    if not loose.size:
+        return labels
+    uu, vv = u.take(loose)[:, None], v.take(loose)[:, None]
+    off = np.abs(vv - a[missing] - b[missing] * uu - shift[missing])  # (loose points, missing)
+    near = np.argmin(off, axis=1)
+    dist = off[np.arange(loose.size), near]
+    take = (dist < 0.25 * spacing[missing].take(near)) & (dist < own.take(loose))
+    found = np.bincount(near[take], minlength=missing.size) >= _MIN_RECOVERED
+    take &= found.take(near)
+    if not take.any():
+        return labels
+    labels = labels.copy()
+    labels[loose[take]] = missing.take(near[take])
+    return labels
 
 
 def _match_table(u: np.ndarray, v: np.ndarray, table: LaserTable, source: str,

@@ -206,15 +206,23 @@ class OffsetLineBeams:
         res = v[far] - self.intercepts_[lab[far]] - self.slopes_[lab[far]] * u[far]
         return float(np.mean(np.abs(res) < 0.25 * self.gap_))
 
-    def line_centres(self, points: np.ndarray, labels: np.ndarray) -> Tuple[np.ndarray, ...]:
+    def line_coords(self, points: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+        """(u, v) = (1/d, z/d) of every point in float64, in the fitted level frame about the
+        fitted spin axis: the plane in which each laser's returns lie on one line."""
+        self._check_fitted()
+        return _line_coords(*_rotate(tuple(points[:, i].astype(np.float64) for i in range(3)),
+                                     getattr(self, "rotation_", None)), self.axis_offset_)
+
+    def line_centres(self, points: np.ndarray, labels: np.ndarray, *,
+                     coords: Optional[Tuple[np.ndarray, np.ndarray]] = None
+                     ) -> Tuple[np.ndarray, ...]:
         """Per fitted line, the mean (u, v) = (1/d, z/d) of its points beyond the fit's range
         cut that lie within _CLIP beam gaps of it (NaN for a line without such points): where
         the data pin the line, even when it is seen at one range only (a ground ring), whose
         intercept and slope are not. The points of lasers too sparse for a line of their own
-        go to the nearest line and would pull its mean off."""
-        self._check_fitted()
-        u, v = _line_coords(*_rotate(tuple(points[:, i].astype(np.float64) for i in range(3)),
-                                     getattr(self, "rotation_", None)), self.axis_offset_)
+        go to the nearest line and would pull its mean off. ``coords``: ``line_coords(points)``
+        if already computed."""
+        u, v = self.line_coords(points) if coords is None else coords
         res = v - self.intercepts_[labels] - self.slopes_[labels] * u
         on = u < 1.0 / getattr(self, "fit_range_", self.min_range)
         on &= np.abs(res) < _CLIP * self.gap_
