@@ -243,8 +243,9 @@ def _meeting_rectangles(cx: np.ndarray, cy: np.ndarray, rx: np.ndarray, ry: np.n
     # off) would overflow integer cell indices; such rectangles are paired by brute force, and
     # the grid is laid from the small ones' corner, its indices clipped to a bounded grid (a
     # monotone clip merges far cells only: every pair that meets is still found, once)
-    span = (np.floor((cx + rx) / cell) - np.floor((cx - rx) / cell) + 1) * \
-        (np.floor((cy + ry) / cell) - np.floor((cy - ry) / cell) + 1)
+    with np.errstate(over="ignore", invalid="ignore"):  # inf / NaN spans are the big ones
+        span = (np.floor((cx + rx) / cell) - np.floor((cx - rx) / cell) + 1) * \
+            (np.floor((cy + ry) / cell) - np.floor((cy - ry) / cell) + 1)
     big = ~(span <= _CELLS_PER_BOX)  # NaN or inf spans too
     big_rows = np.flatnonzero(big)
     small = np.flatnonzero(~big)
@@ -327,7 +328,8 @@ def bev_iou_candidates(boxes: Union[torch.Tensor, np.ndarray], min_iou: float,
     ``max_pairs`` pairs would be tested (the caller splits its work).
     """
     boxes = _as_float64(boxes)
-    area = boxes[:, 3] * boxes[:, 4]
+    with np.errstate(over="ignore", invalid="ignore"):  # an inf area is not usable (below)
+        area = boxes[:, 3] * boxes[:, 4]
     usable = np.flatnonzero(np.isfinite(boxes).all(axis=1) & (area > 0) & np.isfinite(area))
     if len(usable) < 2:
         empty = np.zeros(0, dtype=np.int64)
