@@ -222,6 +222,7 @@ class OffsetLineBeams:
         intercept and slope are not. The points of lasers too sparse for a line of their own
         go to the nearest line and would pull its mean off. ``coords``: ``line_coords(points)``
         if already computed."""
+        self._check_fitted()
         u, v = self.line_coords(points) if coords is None else coords
         res = v - self.intercepts_[labels] - self.slopes_[labels] * u
         on = u < 1.0 / getattr(self, "fit_range_", self.min_range)
