@@ -15,7 +15,10 @@ source, as `st3d-ld run` simulates it), batch 4, 2 torch threads (`st3d-ld run`'
 - --steps rounds after --warmup, the variants round robin within a round (a drifting machine
   hits all alike), each for --streak steps in a row of which the last is timed: in training a
   step follows a step of its own kind, and a distillation step right after a plain one pays
-  about 30 ms more (its teacher's forward pass mostly: the memory the plain step left); the
+  about 30 ms more (its teacher's forward pass mostly: the memory the plain step left); each
+  step gets the next one's batch as the training loop hands it over (``Trainer.step``'s
+  ``upcoming``, for the hooks' ``prefetch``), the timed step too, whose successor's prefetched
+  side is then waited for (``MimicHook.after_train``) before the next variant runs; the
   median ms per step of each, and the ratio distillation / plain;
 - the distillation steps' parts, timed inside those same steps: the teacher's forward pass
   (VFE, scatter, 2-D backbone), its dense head (convs, and the decoding of every anchor's box
@@ -27,10 +30,11 @@ source, as `st3d-ld run` simulates it), batch 4, 2 torch threads (`st3d-ld run`'
   backward (``RoIGridSampler.transposed_product``; ``grid_sample``'s backward before cannot be
   told apart from the student's), and the student's own step (forward, losses, backward,
   optimiser step) = the step minus all of those. Each part's time is its own, without the
-  parts it calls. Where the hook matches ROIs on its worker thread (``MimicHook.before_step``),
-  the NMS and the matching are timed there and listed with "[worker thread, overlapped]": they
-  run during the student's forward pass, and the step pays only for "waiting for the worker's
-  ROI matching" (and for sharing the cores).
+  parts it calls. Parts that run on the hook's worker thread are timed there and listed with
+  "[worker thread, overlapped]": the NMS and the matching (``MimicHook.before_step``: during
+  the student's forward pass) and, where the hook prefetches, the teacher's forward pass and
+  head too (``MimicHook.prefetch``: during the step before); the step pays only for "waiting
+  for the worker (the teacher's side)" (and for sharing the cores).
 
 ``--against-tree PATH`` measures PATH's ``st3d_plugin`` too (PATH holds ``st3d_plugin/`` and
 ``configs/``: a copy of the tree as it was, for a before / after table), ``--against REV``
@@ -46,6 +50,7 @@ The exact command line is printed with the tables; ``--json`` prints one JSON ob
 from __future__ import annotations
 
 import argparse
+import inspect
 import json
 import os
 import shlex
@@ -77,9 +82,10 @@ PARTS = ("teacher forward (VFE, scatter, 2-D backbone)",
          "hook, rest (teacher batch to device, checks)",
          "ROI pooling, backward (in the student's backward pass)",
          "student's own step (forward, losses, backward, optimiser)",
-         "waiting for the worker's ROI matching")
+         "waiting for the worker (the teacher's side)")
 STEP_PARTS = PARTS[:9] + PARTS[10:]  # timed inside the step; PARTS[9] is the remainder
 WORKER = " [worker thread, overlapped]"  # a part timed on the hook's worker thread
+WORKER_PARTS = tuple(p + WORKER for p in PARTS[:4])  # those that may run there
 
 
 def _nms_setting(text: str) -> Tuple[int, int]:
@@ -240,6 +246,7 @@ def measure(args: argparse.Namespace) -> Dict[str, Any]:
     from st3d_plugin.engine.factory import build_trainer
     from st3d_plugin.engine.options import TrainOptions
     from st3d_plugin.engine.pipeline import load_weights
+    from st3d_plugin.engine.trainer import Trainer
     from st3d_plugin.models.build import build_detector
 
     torch.set_num_threads(args.threads)
@@ -279,22 +286,32 @@ def measure(args: argparse.Namespace) -> Dict[str, Any]:
             model.train()
             variants[name] = trainer
         times: Dict[str, List[float]] = {name: [] for name in variants}
+        cpu_times: Dict[str, List[float]] = {name: [] for name in variants}  # all threads'
         split: Dict[str, Dict[str, List[float]]] = {name: defaultdict(list) for name in distilled}
+        hands_over = "upcoming" in inspect.signature(Trainer.step).parameters  # a tree before
         for step in range(args.warmup + args.steps):
             batch = batches[step % len(batches)]
             for name, trainer in variants.items():
-                for _ in range(args.streak):  # the last one timed: it follows its own kind
+                streak = [_copy(batch) for _ in range(args.streak + 1)]
+                for current, upcoming in zip(streak, streak[1:]):  # the last one timed
                     parts.clear()
-                    start = time.perf_counter()
-                    trainer.step(trainer.model, _copy(batch))
+                    start, cpu_start = time.perf_counter(), time.process_time()
+                    if hands_over:
+                        trainer.step(trainer.model, current, upcoming)
+                    else:
+                        trainer.step(trainer.model, current)
                     seconds = time.perf_counter() - start
+                    cpu_seconds = time.process_time() - cpu_start
+                for hook in trainer.hooks if hands_over else ():
+                    hook.after_train()  # the last upcoming's side, waited for, not timed
                 if step < args.warmup:
                     continue
                 times[name].append(1000 * seconds)
+                cpu_times[name].append(1000 * cpu_seconds)
                 if name in split:
                     measured = parts.seconds
                     measured[PARTS[7]] = measured.pop("hook", 0.0)  # the hook's own lines
-                    for part in STEP_PARTS + tuple(p + WORKER for p in PARTS[2:4]):
+                    for part in STEP_PARTS + WORKER_PARTS:
                         split[name][part].append(1000 * measured[part])
                     split[name][PARTS[9]].append(
                         1000 * (seconds - parts.hook - measured[PARTS[8]]))
@@ -303,6 +320,7 @@ def measure(args: argparse.Namespace) -> Dict[str, Any]:
         "package": str(Path(st3d_plugin.__file__).parent),
         "teacher": str(teacher_ckpt),
         "ms_per_step": median,
+        "cpu_ms_per_step": {name: statistics.median(v) for name, v in cpu_times.items()},
         "ratio": {name: median[name] / median["plain"] for name in median if name != "plain"},
         "parts_ms": {name: {part: statistics.median(values) for part, values in rows.items()}
                      for name, rows in split.items()},
@@ -316,7 +334,7 @@ def _table(result: Dict[str, Any], label: str) -> str:
     lines = [f"{label}: {result['package']}",
              "| part (median ms per step) | " + " | ".join(distill) + " |",
              "|---|" + "---|" * len(distill)]
-    rows = [p for p in PARTS + tuple(p + WORKER for p in PARTS[2:4])
+    rows = [p for p in PARTS + WORKER_PARTS
             if p in result["parts_ms"][distill[0]]]  # a tree measured before has fewer
     for part in rows:
         lines.append(f"| {part} | " + " | ".join(f"{result['parts_ms'][n][part]:.0f}"
@@ -325,6 +343,14 @@ def _table(result: Dict[str, Any], label: str) -> str:
         f"**{result['ms_per_step'][n]:.0f}**" for n in distill) + " |")
     lines.append("| plain step | " + " | ".join(
         f"{result['ms_per_step']['plain']:.0f}" for _ in distill) + " |")
+    if "cpu_ms_per_step" in result:  # how much of the 2 cores each kind of step keeps busy
+        cpu, wall = result["cpu_ms_per_step"], result["ms_per_step"]
+
+        def busy(name: str) -> str:
+            return f"{cpu[name]:.0f} ({cpu[name] / wall[name]:.2f})"
+
+        lines.append("| CPU ms of all threads: plain step, distillation step (cores busy) | "
+                     + " | ".join(f"{busy('plain')}, {busy(n)}" for n in distill) + " |")
     lines.append("| **ratio distillation / plain** | " + " | ".join(
         f"**{result['ratio'][n]:.2f}x**" for n in distill) + " |")
     for n in distill if "rounds" in result else ():  # the spread the median hides
@@ -358,6 +384,8 @@ def _median_of(runs: List[Dict[str, Any]]) -> Dict[str, Any]:
         "package": first["package"], "teacher": first["teacher"],
         "ms_per_step": {n: statistics.median(r["ms_per_step"][n] for r in runs)
                         for n in first["ms_per_step"]},
+        "cpu_ms_per_step": {n: statistics.median(r["cpu_ms_per_step"][n] for r in runs)
+                            for n in first["cpu_ms_per_step"]},
         "ratio": {n: statistics.median(r["ratio"][n] for r in runs) for n in first["ratio"]},
         "parts_ms": {n: {p: statistics.median(r["parts_ms"][n][p] for r in runs)
                          for p in first["parts_ms"][n]} for n in first["parts_ms"]},

@@ -329,42 +329,66 @@ def test_roi_head_resumes_mid_run_exactly(tmp_path):
 
 
 @pytest.mark.parametrize("student_type", [ToyStudent, NumpyGtStudent])
-def test_overlapped_roi_matching_equals_the_serial_step(student_type):
-    """In the Trainer the teacher runs in before_step and its NMS and matching on a worker
-    thread during the student's forward pass; without before_step (a hook driven by hand)
-    everything runs in losses. Both give the same weights bit for bit, and the same state of
-    torch's generator after the step's random draws; the worker did the matching. Also when
-    gt_boxes are still numpy in before_step (a pcdet batch)."""
-    threads = []
+def test_overlapped_teacher_side_equals_the_serial_step(student_type):
+    """In the Trainer the teacher's side of a step runs on a worker thread: for an epoch's
+    first step the teacher's forward pass in before_step and its NMS and matching on the
+    worker during the student's forward pass, for every later step all of it on the worker
+    during the step before (prefetch). Without before_step and prefetch (a hook driven by
+    hand) everything runs in losses, and with before_step alone the matching only is
+    overlapped. All three give the same weights bit for bit, and the same state of torch's
+    generator after the steps' random draws. Also when gt_boxes are still numpy (a pcdet
+    batch)."""
+    where = {"forward": [], "match": []}
 
-    def run(overlapped: bool) -> Trainer:
+    def run(mode: str) -> Trainer:
         torch.manual_seed(8)
         hook = hook_for(ToyDetector(), ROI_HEAD=ROI_ON)
-        match = hook._match
-
-        def recorded(*args):
-            threads.append(threading.current_thread().name)
-            return match(*args)
-
-        hook._match = recorded
-        if not overlapped:
+        for name, attr in (("forward", "_teacher_forward"), ("match", "_match")):
+            def recorded(*args, _name=name, _function=getattr(hook, attr)):
+                where[_name].append(threading.current_thread().name)
+                return _function(*args)
+            setattr(hook, attr, recorded)
+        if mode == "serial":
             hook.before_step = lambda batch: None
+        if mode != "prefetch":
+            hook.prefetch = lambda batch: None
         trainer = mimic_trainer(student_type(), [hook], 1, 3)
         trainer.train()
         trainer.generator_state = torch.get_rng_state()
+        assert trainer.hooks[0]._worker is None  # after_train shut the worker down
         return trainer
 
-    serial = run(overlapped=False)
-    assert set(threads) == {threading.current_thread().name}
-    threads.clear()
-    overlapped = run(overlapped=True)
-    assert len(threads) == 3 and all(name.startswith("mimic-roi-matching") for name in threads)
-    assert overlapped.hooks[0]._matcher is None  # after_train shut the worker down
-    assert torch.equal(serial.generator_state, overlapped.generator_state)
-    for ours, theirs in ((overlapped.model, serial.model),
-                         (overlapped.hooks[0].roi_head_, serial.hooks[0].roi_head_)):
-        for (name, a), b in zip(ours.state_dict().items(), theirs.state_dict().values()):
-            assert torch.equal(a, b), name
+    main = threading.current_thread().name
+    serial = run("serial")
+    assert set(where["forward"] + where["match"]) == {main}
+    for mode, teacher_on_worker in (("before_step", 0), ("prefetch", 2)):
+        where = {"forward": [], "match": []}
+        trainer = run(mode)
+        assert len(where["match"]) == 3
+        assert all(name.startswith("mimic-teacher") for name in where["match"])
+        assert sum(name != main for name in where["forward"]) == teacher_on_worker
+        assert torch.equal(serial.generator_state, trainer.generator_state)
+        for ours, theirs in ((trainer.model, serial.model),
+                             (trainer.hooks[0].roi_head_, serial.hooks[0].roi_head_)):
+            for (name, a), b in zip(ours.state_dict().items(), theirs.state_dict().values()):
+                assert torch.equal(a, b), (mode, name)
+
+
+def test_a_prefetch_for_another_batch_is_dropped():
+    """A loop that prefetches one batch and steps another: the prefetched side is waited for
+    and dropped, the step computes its own, and the loss is that of losses alone."""
+    torch.manual_seed(3)
+    student, hook = ToyStudent(), hook_for(ToyDetector())
+    batch, other = make_batch(teacher_seed=1), make_batch(teacher_seed=2)
+    torch.manual_seed(4)
+    expected = hook.losses(student(dict(batch)))["loss_mimic"]
+    hook.prefetch(other)
+    hook.before_step(batch)
+    torch.manual_seed(4)
+    assert torch.equal(hook.losses(student(batch))["loss_mimic"], expected)
+    hook.prefetch(other)
+    hook.after_train()  # waits for the prefetch no step used
+    assert hook._worker is None and hook._ahead is None
 
 
 def test_matching_errors_surface_in_the_step():
@@ -398,7 +422,7 @@ def test_third_party_loop_with_before_step_equals_losses_alone():
             loss.backward()
             grads.append((loss.detach(), student.backbone[0].weight.grad.clone()))
         hook.after_train()
-        assert hook._matcher is None
+        assert hook._worker is None
         return grads
 
     for (loss_a, grad_a), (loss_b, grad_b) in zip(run(True), run(False)):

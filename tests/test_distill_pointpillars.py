@@ -91,9 +91,11 @@ def test_trained_student_is_a_plain_pointpillars(tmp_path):
 
 
 def test_overlapped_step_equals_the_serial_step(tmp_path):
-    """The Trainer's distillation step (teacher in before_step, NMS and matching on the hook's
-    worker thread during the student's forward pass) trains PointPillars to the same weights,
-    bit for bit, as the same steps with everything in losses, at the paper's NMS settings."""
+    """The Trainer's distillation step (the teacher's side on the hook's worker thread: for the
+    first step its NMS and matching during the student's forward pass, for the others the
+    teacher's forward pass too, during the step before) trains PointPillars to the same
+    weights, bit for bit, as the same steps with everything in losses, at the paper's NMS
+    settings."""
     start, teacher = detector(), detector()
 
     def train(overlapped: bool) -> torch.nn.Module:
@@ -102,6 +104,7 @@ def test_overlapped_step_equals_the_serial_step(tmp_path):
         hook = MimicHook(copy.deepcopy(teacher), {"ROI_PER_IMAGE": 32})
         if not overlapped:
             hook.before_step = lambda batch: None
+            hook.prefetch = lambda batch: None
         optimizer = torch.optim.Adam(student.parameters(), lr=1e-3)
         schedule = IterationSchedule(optimizer, lambda step: (1e-3, None))
         loader = [paired_batch(30 + i, 40 + i) for i in range(3)]

@@ -194,6 +194,81 @@ def test_resume_after_kill_inside_an_epoch_equals_uninterrupted_run(tmp_path):
     assert not (tmp_path / "killed" / LATEST_NAME).exists()  # superseded by the epoch's
 
 
+class PrefetchingHook(HookBase):
+    """Records what the loop hands to before_step and prefetch (frame ids)."""
+
+    def __init__(self) -> None:
+        self.events: List[str] = []
+
+    def before_step(self, batch) -> None:
+        self.events.append("before_step " + ",".join(batch["frame_id"]))
+
+    def prefetch(self, batch) -> None:
+        assert isinstance(batch["x"], torch.Tensor) and "pred" not in batch
+        self.events.append("prefetch " + ",".join(batch["frame_id"]))
+
+
+def test_a_prefetching_hook_gets_each_next_batch_after_the_steps_before_step():
+    """Each step: before_step with its batch, then prefetch with the batch the next step gets;
+    an epoch's last step prefetches nothing (the next epoch's shuffle is not drawn yet). The
+    batches are those of a loop without a prefetching hook, in the same order."""
+    seed_everything(1)
+    hook = PrefetchingHook()
+    make_trainer(2, hooks=[hook], ckpt_save_interval_minutes=0).train()
+    steps = [e.split()[1] for e in hook.events if e.startswith("before_step")]
+    assert len(steps) == 8
+    expected = []
+    for epoch in range(2):
+        batches = steps[4 * epoch: 4 * epoch + 4]
+        for i, batch in enumerate(batches):
+            expected.append(f"before_step {batch}")
+            if i + 1 < len(batches):
+                expected.append(f"prefetch {batches[i + 1]}")
+    assert hook.events == expected
+
+    class Recording(HookBase):
+        def __init__(self) -> None:
+            self.batches: List[str] = []
+
+        def before_step(self, batch) -> None:
+            self.batches.append(",".join(batch["frame_id"]))
+
+    seed_everything(1)
+    without = Recording()
+    make_trainer(2, hooks=[without], ckpt_save_interval_minutes=0).train()
+    assert without.batches == steps
+
+
+def test_resume_inside_an_epoch_with_read_ahead_equals_uninterrupted_run(tmp_path):
+    """With a prefetching hook the loop reads one batch ahead, so a batch is read before the
+    step before it, whose dropout draws from torch's generator, and ToyDataset's noise draws
+    from NumPy's. Killed at iteration 7 after the latest_model of iteration 6, the resumed run
+    reads batch 7 again from the random states it was first read from and ends with the
+    uninterrupted run's weights bit for bit."""
+    def run(ckpt_dir: Path, kill_at: int = -1) -> Trainer:
+        return with_step_clock(make_trainer, 3, ckpt_dir,
+                               hooks=[CountingHook(kill_at), PrefetchingHook()],
+                               ckpt_save_interval_minutes=1.5)
+
+    seed_everything(1)
+    full = run(tmp_path / "full")
+    full.train()
+    seed_everything(1)
+    with pytest.raises(KeyboardInterrupt):
+        run(tmp_path / "killed", kill_at=7).train()
+    latest = load_checkpoint(tmp_path / "killed" / LATEST_NAME)
+    assert (latest["it"], latest["epoch_batches"]) == (6, 2) and "upcoming_rng" in latest
+    seed_everything(123)
+    resumed = run(tmp_path / "killed")
+    resumed.train()
+    assert resumed.iteration == full.iteration == 12
+    for (name, a), b in zip(full.model.state_dict().items(), resumed.model.state_dict().values()):
+        assert torch.equal(a, b), name
+    assert resumed.epoch_means == full.epoch_means
+    events = [e for e in resumed.hooks[1].events if e.startswith("before_step")]
+    assert events == [e for e in full.hooks[1].events if e.startswith("before_step")][6:]
+
+
 @pytest.mark.parametrize("kind, clip", [("nan", None), ("grad", None), ("grad", 10.0)])
 def test_non_finite_step_stops_the_run_and_saves_nothing_of_it(tmp_path, kind, clip):
     """A NaN loss term, or an infinite gradient (checked on the clip's norm when clipping), at

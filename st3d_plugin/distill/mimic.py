@@ -168,13 +168,24 @@ def _lowest_priority() -> None:
             pass
 
 
+Matched = Tuple[Proposals, torch.Tensor, torch.Tensor]  # proposals, their best gt's IoU, that gt
+TeacherSide = Tuple[Dict[str, Any], Optional[Matched]]  # the teacher's outputs, their matching
+
+
 class _Pending(NamedTuple):
-    """The teacher's side of a step, from ``before_step``: the teacher input it read (to know
-    the batch again), its outputs and the ROI matching under way (None: no ROIs needed)."""
+    """The teacher's side of one step, under way: the teacher input it reads (to know the
+    batch again) and the worker's result, the teacher's outputs and its ROI matching (None:
+    no ROIs needed)."""
 
     teacher_input: Any
-    teacher_out: Dict[str, Any]
-    matching: Optional[Future]
+    side: Future
+
+
+def _done(value: Any) -> Future:
+    """A future that already holds ``value`` (a side computed without the worker)."""
+    future: Future = Future()
+    future.set_result(value)
+    return future
 
 
 class MimicHook(HookBase):
@@ -205,8 +216,9 @@ class MimicHook(HookBase):
         self.roi_head_: Optional[LightRoIHead] = None
         self.roi_channels_: Optional[int] = None  # the map's channels the head was built for
         self._workspace: Dict[str, torch.Tensor] = {}  # the mimic loss's buffers, kept
-        self._matcher: Optional[ThreadPoolExecutor] = None  # one worker: the ROI matching
+        self._worker: Optional[ThreadPoolExecutor] = None  # one thread: the teacher's side
         self._pending: Optional[_Pending] = None  # the teacher's side of the current step
+        self._ahead: Optional[_Pending] = None  # prefetch's: that of the next batch
 
     # -- set-up ------------------------------------------------------------------------------
     def before_train(self) -> None:
@@ -254,74 +266,105 @@ class MimicHook(HookBase):
     def _needs_samples(self) -> bool:
         return self.cfg_.MIMIC_REGION == "roi" or self.cfg_.ROI_HEAD.ENABLED
 
-    def _match(self, teacher_out: Mapping[str, Any], gt_boxes: torch.Tensor
-               ) -> Tuple[Proposals, torch.Tensor, torch.Tensor]:
+    def _match(self, teacher_out: Mapping[str, Any], gt_boxes: Any) -> Matched:
         """The teacher's proposals after NMS and their best gt: all of the ROI sampling that
-        draws no random number."""
+        draws no random number. ``gt_boxes`` may still be numpy (a pcdet batch before its
+        model converts it); ``match_gt`` casts to the proposals' dtype, so the gt compares as
+        the converted one would."""
         cfg = self.cfg_
         boxes = teacher_out.get("batch_box_preds")
         if boxes is None:  # a head that decodes on demand (prepare)
             boxes = self.teacher.dense_head.frame_boxes(teacher_out)
         proposals = select_proposals(boxes, teacher_out["batch_cls_preds"], cfg.NMS_PRE_MAXSIZE,
                                      cfg.NMS_POST_MAXSIZE, cfg.NMS_THRESH)
+        gt_boxes = torch.as_tensor(gt_boxes, device=proposals.boxes.device)
         return (proposals, *match_gt(proposals, gt_boxes, cfg.SAMPLE_ROI_BY_EACH_CLASS))
 
-    def _draw(self, matched: Tuple[Proposals, torch.Tensor, torch.Tensor]) -> RoISamples:
+    def _matched(self, teacher_out: Dict[str, Any], gt_boxes: Any) -> TeacherSide:
+        matched = self._match(teacher_out, gt_boxes) if self._needs_samples() else None
+        return teacher_out, matched
+
+    def _teacher_side(self, batch: Mapping[str, Any]) -> TeacherSide:
+        """The teacher's outputs for ``batch`` and their ROI matching: everything of a step
+        that reads the batch alone."""
+        return self._matched(self._teacher_forward(batch, self.device_), batch["gt_boxes"])
+
+    def _draw(self, matched: Matched) -> RoISamples:
         cfg = self.cfg_
         return draw_rois(*matched, cfg.ROI_PER_IMAGE, cfg.FG_RATIO, cfg.REG_FG_THRESH,
                          cfg.CLS_BG_THRESH_LO, cfg.HARD_BG_RATIO)
 
-    def before_step(self, batch: Dict[str, Any]) -> None:
-        """The teacher's forward pass, and its ROI matching started on a worker thread: the
-        NMS and the matching are numpy and small torch operations on one core, so they run
-        while the student's forward pass keeps torch's threads busy (on 2 cores they were a
-        sixth of a plain step with one core idle). :meth:`losses` collects them; the random
-        draws stay there, in the step's order, so a step equals a serial one bit for bit."""
+    def _submit(self, function: Any, *args: Any) -> Future:
+        if self._worker is None:
+            self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="mimic-teacher",
+                                              initializer=_lowest_priority)
+        return self._worker.submit(function, *args)
+
+    def _check_prepared(self) -> None:
         if self.cfg_ is None:
             raise RuntimeError("MimicHook.prepare(device) (or before_train) must run first")
-        self._collect_pending()  # a step that failed before its losses leaves one behind
-        device = self.device_
-        teacher_out = self._teacher_forward(batch, device)
-        matching = None
-        if self._needs_samples():
-            if self._matcher is None:
-                self._matcher = ThreadPoolExecutor(max_workers=1,
-                                                   thread_name_prefix="mimic-roi-matching",
-                                                   initializer=_lowest_priority)
-            # a pcdet batch still holds numpy here (its model converts it in forward); match_gt
-            # casts to the proposals' dtype, so the gt compares as the converted one would
-            gt_boxes = torch.as_tensor(batch["gt_boxes"], device=device)
-            matching = self._matcher.submit(self._match, teacher_out, gt_boxes)
-        self._pending = _Pending(batch.get("teacher"), teacher_out, matching)
 
-    def _collect_pending(self) -> Optional["_Pending"]:
-        """The pending teacher side, its matching finished (so no worker outlives its step)."""
+    def prefetch(self, batch: Dict[str, Any]) -> None:
+        """The teacher's side of the next step's ``batch`` (its forward pass, NMS and ROI
+        matching) started on the worker thread, to run while this step trains the student:
+        the teacher is frozen, so that side reads the batch alone, and on 2 cores a plain step
+        leaves about a quarter of the CPU idle (docs/distillation.md, Cost). The worker takes one
+        job at a time in order, so this step's own side, started before, is done first."""
+        self._check_prepared()
+        self._drop_ahead()
+        if batch.get("teacher") is not None:  # else that step's before_step says what is wrong
+            self._ahead = _Pending(batch["teacher"], self._submit(self._teacher_side, batch))
+
+    def before_step(self, batch: Dict[str, Any]) -> None:
+        """The teacher's side of this step: the one ``prefetch`` started when it was for this
+        batch; else the teacher's forward pass now, and its ROI matching on the worker thread,
+        where the NMS and the matching (numpy and small torch operations on one core) run while
+        the student's forward pass keeps torch's threads busy. :meth:`losses` collects it; the
+        random draws stay there, in the step's order, so a step equals a serial one bit for
+        bit."""
+        self._check_prepared()
+        self._collect_pending()  # a step that failed before its losses leaves one behind
+        ahead = self._ahead
+        if ahead is not None and ahead.teacher_input is batch.get("teacher"):
+            self._ahead, self._pending = None, ahead
+            return
+        self._drop_ahead()  # a prefetch for another batch
+        teacher_out = self._teacher_forward(batch, self.device_)
+        side = (self._submit(self._matched, teacher_out, batch["gt_boxes"])
+                if self._needs_samples() else _done((teacher_out, None)))
+        self._pending = _Pending(batch.get("teacher"), side)
+
+    def _collect_pending(self) -> Optional[_Pending]:
+        """The pending teacher side, finished (so no worker outlives its step)."""
         pending, self._pending = self._pending, None
-        if pending is not None and pending.matching is not None:
-            pending.matching.exception()  # waits; an error is raised where it is used
+        if pending is not None:
+            pending.side.exception()  # waits; an error is raised where it is used
         return pending
+
+    def _drop_ahead(self) -> None:
+        ahead, self._ahead = self._ahead, None
+        if ahead is not None:
+            ahead.side.exception()  # waits: a prefetch no step will use
 
     def after_train(self) -> None:
         self._collect_pending()
-        if self._matcher is not None:
-            self._matcher.shutdown(wait=True)
-            self._matcher = None
+        self._drop_ahead()
+        if self._worker is not None:
+            self._worker.shutdown(wait=True)
+            self._worker = None
 
     def losses(self, batch: Dict[str, Any]) -> Dict[str, torch.Tensor]:
         """``loss_mimic`` = LOSS_WEIGHT * L_m from the student's already computed batch (the
         teacher's side from :meth:`before_step` when it ran for this batch, else here)."""
-        if self.cfg_ is None:
-            raise RuntimeError("MimicHook.prepare(device) (or before_train) must run first")
+        self._check_prepared()
         cfg = self.cfg_
         student = batch["spatial_features_2d"]
         pending = self._collect_pending()
         if pending is not None and pending.teacher_input is batch.get("teacher"):
-            teacher_out = pending.teacher_out
-            matched = pending.matching.result() if pending.matching is not None else None
+            teacher_out, matched = pending.side.result()
         else:
-            teacher_out = self._teacher_forward(batch, student.device)
-            matched = (self._match(teacher_out, batch["gt_boxes"]) if self._needs_samples()
-                       else None)
+            teacher_out, matched = self._matched(
+                self._teacher_forward(batch, student.device), batch["gt_boxes"])
         teacher = teacher_out["spatial_features_2d"].detach()
         if teacher.shape != student.shape:
             raise InputError(f"teacher spatial_features_2d {tuple(teacher.shape)} should have "

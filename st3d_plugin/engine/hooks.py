@@ -96,6 +96,13 @@ class HookBase:
     def before_step(self, batch: Dict[str, Any]) -> None:
         """Called with the batch (already on the device) before the forward pass."""
 
+    def prefetch(self, batch: Dict[str, Any]) -> None:
+        """Called with the next batch of the epoch (as the loader gave it, not yet on the
+        device) after ``before_step`` of the current one: work that reads that batch alone (a
+        frozen teacher's forward pass) can start here and run during this step. An epoch's
+        first step gets no prefetch, and a loop may never call it: a hook's results must be
+        the same either way."""
+
     def losses(self, batch: Dict[str, Any]) -> Dict[str, torch.Tensor]:
         """Extra named loss terms from the batch after the forward pass (e.g. ``loss_mimic``)."""
         return {}

@@ -1,13 +1,14 @@
 """The one training loop: epochs x iterations, hooks, named losses, checkpoints, exact resume.
 
-Per iteration: schedule the lr, move the batch to the device, ``before_step`` hooks, forward,
-``model.losses(batch)`` (times ``model_loss_weight``) plus every hook's ``losses(batch)`` summed
-(names must not clash), one backward, gradient clipping, optimiser step, ``after_step`` hooks.
-Modules a hook trains (``HookBase.add_trainable``, e.g. the distillation ROI head) join the
-one optimiser as param groups, so the clip, the schedule, DDP averaging and the checkpoint cover
-them too. A non-finite loss term or gradient norm stops the run with
-:class:`~st3d_plugin.errors.NonFiniteLossError` before the optimiser step: no weights, checkpoint
-or result of that step exist.
+Per iteration: schedule the lr, move the batch to the device, ``before_step`` hooks, the
+``prefetch`` hooks with the epoch's next batch (only when a hook has one: the loader is then
+read one batch ahead), forward, ``model.losses(batch)`` (times ``model_loss_weight``) plus every
+hook's ``losses(batch)`` summed (names must not clash), one backward, gradient clipping,
+optimiser step, ``after_step`` hooks. Modules a hook trains (``HookBase.add_trainable``, e.g.
+the distillation ROI head) join the one optimiser as param groups, so the clip, the schedule,
+DDP averaging and the checkpoint cover them too. A non-finite loss term or gradient norm stops
+the run with :class:`~st3d_plugin.errors.NonFiniteLossError` before the optimiser step: no
+weights, checkpoint or result of that step exist.
 
 After each epoch: a checkpoint ``checkpoint_epoch_N.pth`` (rank 0 only), keeping the newest
 ``max_ckpt_save_num``. Inside an epoch, every ``ckpt_save_interval_minutes`` (rank 0's clock; 0:
@@ -28,8 +29,8 @@ import logging
 import math
 import time
 from pathlib import Path
-from typing import (Any, Callable, Dict, Iterable, List, Mapping, NamedTuple, Optional,
-                    Sequence)
+from typing import (Any, Callable, Dict, Iterable, Iterator, List, Mapping, NamedTuple,
+                    Optional, Sequence, Tuple)
 
 import torch
 import torch.distributed as dist
@@ -50,6 +51,11 @@ from st3d_plugin.errors import InputError, NonFiniteLossError
 from st3d_plugin.malloc import keep_freed_memory
 
 LOGGER = logging.getLogger(__name__)
+
+
+def _prefetches(hook: HookBase) -> bool:
+    """Whether ``hook`` overrides ``HookBase.prefetch`` (its loop then reads one batch ahead)."""
+    return type(hook).prefetch is not HookBase.prefetch
 
 
 def hook_key(index: int, hook: HookBase) -> str:
@@ -86,12 +92,14 @@ def _average_gradients(params: Sequence[torch.Tensor]) -> None:
 
 class _EpochPosition(NamedTuple):
     """Where a mid-epoch checkpoint resumes: batches done, their logged sums, and this rank's
-    random states at the epoch's start and at the checkpoint (None: another world size)."""
+    random states at the epoch's start, at the checkpoint and, in a loop that reads ahead,
+    before it read the next batch (None: another world size, or not read ahead)."""
 
     batches: int
     sums: Dict[str, float]
     epoch_rng: Optional[Dict[str, Any]]
     rng: Optional[Dict[str, Any]]
+    upcoming_rng: Optional[Dict[str, Any]]
 
 
 class Trainer:
@@ -136,6 +144,7 @@ class Trainer:
         self._resume_at: Optional[_EpochPosition] = None
         self._epoch_rng: Dict[str, Any] = {}  # this rank's random states at the epoch's start
         self._epoch_sampler_rng: Optional[torch.Tensor] = None
+        self._upcoming_rng: Optional[Dict[str, Any]] = None  # before the last batch read ahead
         self._last_save = 0.0
         if context.device.type == "cpu":
             # denormal floats (tiny gradients, BatchNorm terms) cost the CPU tens of cycles
@@ -166,6 +175,8 @@ class Trainer:
         if epoch_batches:
             state.update(epoch_batches=epoch_batches, epoch_sums=dict(epoch_sums or {}),
                          epoch_rng=all_gather_objects(self._epoch_rng))
+            if self._upcoming_rng is not None:
+                state["upcoming_rng"] = all_gather_objects(self._upcoming_rng)
         return state
 
     def load_state_dict(self, state: Dict[str, Any]) -> None:
@@ -200,10 +211,12 @@ class Trainer:
                                  f"{self.epoch + 1}, but this loader has {len(self.loader)}; "
                                  "resume with the same data and batch size")
             rank = self.context.rank
+            upcoming = state.get("upcoming_rng")
             self._resume_at = _EpochPosition(
                 batches, dict(state["epoch_sums"]),
                 state["epoch_rng"][rank] if same_world else None,
-                rngs[rank] if same_world else None)
+                rngs[rank] if same_world else None,
+                upcoming[rank] if same_world and upcoming else None)
 
     def _shuffle_generator(self) -> Optional[torch.Generator]:
         """The loader's own shuffling generator (a seeded RandomSampler's), if it has one."""
@@ -286,24 +299,32 @@ class Trainer:
             self._epoch_rng = rng_state()
             self._epoch_sampler_rng = None if generator is None else generator.get_state()
         batches = iter(self.loader)
-        done, sums = 0, {}
+        done, sums, read = 0, {}, []
+        reads_ahead = any(_prefetches(hook) for hook in self.hooks)
         if position is not None:
             # the batches done before the kill, loaded again and dropped: the loader continues
             # with the same batches an uninterrupted run gets; then the random states at the kill
             for _ in itertools.islice(batches, position.batches):
                 pass
             done, sums = position.batches, position.sums
+            if reads_ahead and position.upcoming_rng is not None:
+                # the run had read the next batch before the step of the checkpoint: read it
+                # again from the states it was read from
+                set_rng_state(position.upcoming_rng)
+                read = list(itertools.islice(batches, 1))
             if position.rng is not None:
                 set_rng_state(position.rng)
         steps = frames = 0
         start = time.perf_counter()
-        bar = tqdm(batches, total=len(self.loader), initial=done,
+        pairs = self._with_upcoming(itertools.chain(read, batches)) if reads_ahead else \
+            ((batch, None) for batch in batches)
+        bar = tqdm(pairs, total=len(self.loader), initial=done,
                    desc=f"epoch {self.epoch + 1}/{self.total_epochs}",
                    disable=not (self.progress and self.context.is_main), dynamic_ncols=True,
                    leave=False)
-        for batch in bar:
+        for batch, upcoming in bar:
             frames += int(batch.get("batch_size", 0))
-            self.step(network, batch)
+            self.step(network, batch, upcoming)
             steps += 1
             done += 1
             for name, value in self.last_losses.items():
@@ -324,17 +345,38 @@ class Trainer:
                     "process), mean %s", self.epoch + 1, self.total_epochs, steps, frames,
                     seconds, frames / max(seconds, 1e-9), means)
 
+    def _with_upcoming(self, batches: Iterator[Dict[str, Any]]
+                       ) -> Iterator[Tuple[Dict[str, Any], Optional[Dict[str, Any]]]]:
+        """Each batch with the one after it (None after the last), the random states before
+        each read kept for a mid-epoch checkpoint. A loader whose batches draw from the global
+        generators in this process (augmentation without its own generator, no workers) draws
+        them in another order than a loop that does not read ahead; a resumed run still
+        equals an uninterrupted one."""
+        current = next(batches, None)
+        while current is not None:
+            if self._saves_latest():
+                self._upcoming_rng = rng_state()
+            upcoming = next(batches, None)
+            yield current, upcoming
+            current = upcoming
+        self._upcoming_rng = None
+
     def forward_batch(self, batch: Dict[str, Any]) -> Dict[str, Any]:
         """The model's forward pass on one loader batch (moved to the device), as a step runs
         it but without the hooks and the loss: what re-estimating statistics needs."""
         return self.model(batch_to_device(batch, self.context.device))
 
-    def step(self, network: torch.nn.Module, batch: Dict[str, Any]) -> None:
-        """One iteration on one batch."""
+    def step(self, network: torch.nn.Module, batch: Dict[str, Any],
+             upcoming: Optional[Dict[str, Any]] = None) -> None:
+        """One iteration on one batch; ``upcoming``, the batch the next step will get (None
+        for an epoch's last), goes to the hooks' ``prefetch``."""
         self.scheduler.step(self.iteration)
         batch = batch_to_device(batch, self.context.device)
         for hook in self.hooks:
             hook.before_step(batch)
+        if upcoming is not None:
+            for hook in self.hooks:
+                hook.prefetch(upcoming)
         batch = network(batch)
         losses = {name: value * self.model_loss_weight
                   for name, value in self.model.losses(batch).items()}
