@@ -328,21 +328,25 @@ def test_roi_head_resumes_mid_run_exactly(tmp_path):
             assert torch.equal(a, b), name
 
 
-@pytest.mark.parametrize("student_type", [ToyStudent, NumpyGtStudent])
-def test_overlapped_teacher_side_equals_the_serial_step(student_type):
+@pytest.mark.parametrize("student_type, region, roi_head", [
+    (ToyStudent, "roi", True), (NumpyGtStudent, "roi", True), (ToyStudent, "roi", False),
+    (ToyStudent, "gt", False), (ToyStudent, "all", False), (ToyStudent, "all", True)])
+def test_overlapped_teacher_side_equals_the_serial_step(student_type, region, roi_head):
     """In the Trainer the teacher's side of a step runs on a worker thread: for an epoch's
     first step the teacher's forward pass in before_step and its NMS and matching on the
     worker during the student's forward pass, for every later step all of it on the worker
     during the step before (prefetch). Without before_step and prefetch (a hook driven by
     hand) everything runs in losses, and with before_step alone the matching only is
     overlapped. All three give the same weights bit for bit, and the same state of torch's
-    generator after the steps' random draws. Also when gt_boxes are still numpy (a pcdet
-    batch)."""
+    generator after the steps' random draws: with ROIs, with numpy gt_boxes (a pcdet batch),
+    and for the regions that need no matching (gt, all) unless the ROI head samples."""
     where = {"forward": [], "match": []}
+    extra = {"ROI_HEAD": ROI_ON} if roi_head else {}
+    matches = 3 if region == "roi" or roi_head else 0
 
     def run(mode: str) -> Trainer:
         torch.manual_seed(8)
-        hook = hook_for(ToyDetector(), ROI_HEAD=ROI_ON)
+        hook = hook_for(ToyDetector(), MIMIC_REGION=region, **extra)
         for name, attr in (("forward", "_teacher_forward"), ("match", "_match")):
             def recorded(*args, _name=name, _function=getattr(hook, attr)):
                 where[_name].append(threading.current_thread().name)
@@ -361,15 +365,18 @@ def test_overlapped_teacher_side_equals_the_serial_step(student_type):
     main = threading.current_thread().name
     serial = run("serial")
     assert set(where["forward"] + where["match"]) == {main}
+    assert len(where["match"]) == matches
     for mode, teacher_on_worker in (("before_step", 0), ("prefetch", 2)):
         where = {"forward": [], "match": []}
         trainer = run(mode)
-        assert len(where["match"]) == 3
+        assert len(where["match"]) == matches
         assert all(name.startswith("mimic-teacher") for name in where["match"])
         assert sum(name != main for name in where["forward"]) == teacher_on_worker
         assert torch.equal(serial.generator_state, trainer.generator_state)
-        for ours, theirs in ((trainer.model, serial.model),
-                             (trainer.hooks[0].roi_head_, serial.hooks[0].roi_head_)):
+        modules = [(trainer.model, serial.model)]
+        if roi_head:
+            modules.append((trainer.hooks[0].roi_head_, serial.hooks[0].roi_head_))
+        for ours, theirs in modules:
             for (name, a), b in zip(ours.state_dict().items(), theirs.state_dict().values()):
                 assert torch.equal(a, b), (mode, name)
 
