@@ -172,6 +172,14 @@ Matched = Tuple[Proposals, torch.Tensor, torch.Tensor]  # proposals, their best 
 TeacherSide = Tuple[Dict[str, Any], Optional[Matched]]  # the teacher's outputs, their matching
 
 
+def _start_worker(device: torch.device) -> None:
+    """The worker thread at the lowest priority and, on a GPU, on the hook's device (a new
+    thread's current CUDA device is the first one, whatever the rank's is)."""
+    _lowest_priority()
+    if device.type == "cuda":
+        torch.cuda.set_device(device)
+
+
 class _Pending(NamedTuple):
     """The teacher's side of one step, under way: the teacher input it reads (to know the
     batch again) and the worker's result, the teacher's outputs and its ROI matching (None:
@@ -297,7 +305,7 @@ class MimicHook(HookBase):
     def _submit(self, function: Any, *args: Any) -> Future:
         if self._worker is None:
             self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="mimic-teacher",
-                                              initializer=_lowest_priority)
+                                              initializer=_start_worker, initargs=(self.device_,))
         return self._worker.submit(function, *args)
 
     def _check_prepared(self) -> None:
