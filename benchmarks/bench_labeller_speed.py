@@ -11,6 +11,9 @@
    folder: copies of the KITTI sweeps, each turned about z by a multiple of 24 degrees and
    shuffled (simulated HDL-64E road sweeps, ``sim.close_range.simulated_sweep``, when
    ../shared/realdata is absent). The target is >= 60x faster than K-Means alone on them.
+   Each round also times the command's start-up alone (``beams downsample --help``: the same
+   imports, no frame), the floor under the folder's time: the output gives the ratio that the
+   start-up alone allows and the milliseconds a frame that the target leaves after it.
 
 K-Means is ``KMeansBeams(64)`` (1-D K-Means on zenith, today's ``n_init="auto"``), fit plus
 predict, BLAS and OpenMP held to one thread (threadpoolctl), timed on ``--kmeans-frames`` of the
@@ -82,18 +85,25 @@ def command() -> list:
     return [str(script)] if script.is_file() else [sys.executable, "-m", "st3d_plugin.cli.main"]
 
 
-def run_folder(src: Path, out: Path, env: dict, workers: int) -> tuple:
-    """Seconds of wall clock and of CPU (user + system, the command and its workers) for one
-    ``beams downsample`` of the folder (a fresh output)."""
-    shutil.rmtree(out, ignore_errors=True)
+def run_command(arguments: list, env: dict) -> tuple:
+    """Seconds of wall clock and of CPU (user + system, the command and its workers) of one
+    ``st3d-ld`` command."""
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     start = time.perf_counter()
-    subprocess.run(command() + ["beams", "downsample", str(src), "--mode", "16*", "--output",
-                                str(out), "--workers", str(workers), "--quiet"],
-                   env=env, check=True, stdout=subprocess.DEVNULL)
+    subprocess.run(command() + arguments, env=env, check=True, stdout=subprocess.DEVNULL)
     wall = time.perf_counter() - start
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     return wall, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+
+
+def run_folder(src: Path, out: Path, env: dict, workers: int) -> tuple:
+    """``run_command`` of one ``beams downsample`` of the folder (a fresh output)."""
+    shutil.rmtree(out, ignore_errors=True)
+    return run_command(["beams", "downsample", str(src), "--mode", "16*", "--output", str(out),
+                        "--workers", str(workers), "--quiet"], env)
+
+
+START_UP = ["beams", "downsample", "--help"]  # the command's start-up: imports, no frame
 
 
 def kmeans_s(files: list) -> tuple:
@@ -150,11 +160,12 @@ def main() -> int:
                                                    "PYTHONPYCACHEPREFIX": str(Path(tmp) / "pyc2")}
         for e in [env] + ([other] if other else []):
             run_folder(src, out, e, args.workers)  # warm-up: the bytecode cache, the page cache
-        folder, compared, kmeans, cold = [], [], [], []
+        folder, compared, kmeans, cold, start_up = [], [], [], [], []
         for _ in range(args.rounds):
             if other:
                 compared.append(run_folder(src, out, other, args.workers))
             folder.append(run_folder(src, out, env, args.workers))
+            start_up.append(run_command(START_UP, env))
             kmeans.append(kmeans_s(files[:args.kmeans_frames]))
             cold.append(cold_ms(sweeps, args.repeats))
         km_s = statistics.median(k[0] for k in kmeans)
@@ -163,6 +174,7 @@ def main() -> int:
         cold_med = statistics.median(per_sweep)
         folder_s = statistics.median(f[0] for f in folder)
         folder_cpu = statistics.median(f[1] for f in folder)
+        start_s = statistics.median(f[0] for f in start_up)
         result = {
             "sweeps": what, "points": [len(p) for p in sweeps], "rounds": args.rounds,
             "workers": args.workers, "pycache": not args.no_pycache,
@@ -178,7 +190,15 @@ def main() -> int:
             "kmeans_45_sweeps_s": round(FRAMES * km_s, 2),
             "kmeans_over_folder": round(FRAMES * km_s / folder_s, 1),
             "kmeans_over_folder_cpu": round(FRAMES * km_cpu / folder_cpu, 1),
-            "folder_target_x": FOLDER_TARGET_X}
+            "folder_target_x": FOLDER_TARGET_X,
+            # the floor: the same command's start-up with no frame to do (``--help``), what
+            # the ratio would be if the fit and the 45 frames cost nothing, and what is left
+            # a frame (fit included) within the target after the start-up
+            "start_up_s_per_round": [round(f[0], 3) for f in start_up],
+            "kmeans_over_start_up": round(FRAMES * km_s / start_s, 1),
+            "ms_a_frame_left_at_target": round(
+                1e3 * (FRAMES * km_s / FOLDER_TARGET_X - start_s) / FRAMES, 2),
+            "ms_a_frame_now": round(1e3 * (folder_s - start_s) / FRAMES, 2)}
         if other:
             result.update({
                 "compare": args.compare,

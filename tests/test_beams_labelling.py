@@ -176,7 +176,8 @@ def real_sweeps(kitti_sweeps, nuscenes_sweeps):
 
 @pytest.mark.parametrize("seed", [0, 1, 2, 3])
 def test_default_agrees_with_the_true_ring_on_real_sweeps(real_sweeps, seed):
-    """>= 99 % on every sweep, for several shuffles and fit seeds (no point order is used)."""
+    """>= 99.5 % on every sweep (issue 15, item 2), for several shuffles and fit seeds (no
+    point order is used)."""
     scores = {}
     for sweep in real_sweeps:
         name, pts, ring, keep, beams = _shuffled(sweep, seed)
@@ -186,7 +187,7 @@ def test_default_agrees_with_the_true_ring_on_real_sweeps(real_sweeps, seed):
         # 0 = lowest: the median zenith of the scored points rises with the label
         rises = np.diff([np.median(zenith(pts[keep & (labels == k)])) for k in range(beams)])
         assert np.all(rises > 0), (name, np.flatnonzero(rises <= 0))
-    low = {k: v for k, v in scores.items() if v < 0.99}
+    low = {k: v for k, v in scores.items() if v < 0.995}
     assert not low, f"seed {seed}: default method below 99 % on {low}; all scores {scores}"
 
 
@@ -204,7 +205,7 @@ def test_default_on_fewer_beam_subsets_of_a_kitti_sweep(real_sweeps, beams):
     step = 64 // beams
     keep = ring % step == 0  # every step-th laser: a sparser sensor with the same geometry
     labels = label_beams(pts[keep], beams, source=name)
-    assert agreement(labels, ring[keep] // step) > 0.99
+    assert agreement(labels, ring[keep] // step) >= 0.995
 
 
 def test_a_model_fitted_once_labels_later_frames(real_sweeps):
@@ -213,9 +214,9 @@ def test_a_model_fitted_once_labels_later_frames(real_sweeps):
         pytest.skip("needs the three KITTI sweeps")
     model = fit_beam_model([kitti[0][1]], 64)
     for name, pts, ring, _, _ in kitti[1:]:
-        assert agreement(label_beams(pts, 64, model=model, source=name), ring) > 0.99, name
+        assert agreement(label_beams(pts, 64, model=model, source=name), ring) >= 0.995, name
     pooled = fit_beam_model([kitti[0][1], kitti[1][1]], 64, seed=3)
-    assert agreement(pooled.predict(kitti[2][1]), kitti[2][2]) > 0.99
+    assert agreement(pooled.predict(kitti[2][1]), kitti[2][2]) >= 0.995
 
 
 def test_model_reuse_is_checked():

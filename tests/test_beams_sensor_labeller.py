@@ -93,13 +93,13 @@ def test_real_kitti_sweeps_fit_once_and_a_remounted_sensor_is_refitted(kitti_swe
     sweeps = [read_points(p) for p in kitti_sweeps]
     labeller = SensorLabeller(64, reference=lambda: sweeps[0], reference_name=kitti_sweeps[0].name)
     for path, points in zip(kitti_sweeps[1:], sweeps[1:]):
-        assert agreement(labeller.labels(points), kitti_raw_order_rings(points)) > 0.99, path.name
+        assert agreement(labeller.labels(points), kitti_raw_order_rings(points)) >= 0.995, path.name
     assert labeller.refits == 0
     raised = sweeps[1].copy()  # the same scan from a sensor mounted 5 cm higher
     raised[:, 2] -= 0.05
     labels = labeller.labels(raised)
     assert labeller.refits == 1
-    assert agreement(labels, kitti_raw_order_rings(sweeps[1])) > 0.99
+    assert agreement(labels, kitti_raw_order_rings(sweeps[1])) >= 0.995
 
 
 def test_downsample_fits_the_folder_once_and_records_it(capsys, tmp_path, fit_calls):
