@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import yaml
 
+from st3d_plugin.beams.label_checks import empty_beams
 from st3d_plugin.beams.labelling import label_beams, label_with_profile
 from st3d_plugin.beams.pointio import read_points
 from st3d_plugin.beams.profiles import available_profiles
@@ -105,7 +106,7 @@ def test_a_sparse_laser_merged_into_its_neighbour_is_given_back():
     labels = np.where(truth == 60, 59, truth)
     out = _recover_merged_lasers(labels, u, v, table)
     np.testing.assert_array_equal(out, truth)
-    assert np.flatnonzero(np.bincount(out, minlength=table.beams) == 0).tolist() == [70]
+    assert empty_beams(out, table.beams).tolist() == [70]
     np.testing.assert_array_equal(_recover_merged_lasers(truth, u, v, table), truth)
 
 
